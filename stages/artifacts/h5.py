@@ -1,0 +1,171 @@
+"""HDF5 artifacts: one file per stage, with provenance on the root and validation on read.
+
+Root attributes on every file:
+  format          scene | scene_features | matches | poses
+  schema_version  int, :data:`SCHEMA_VERSION`
+  gsvisloc_version
+  config          the resolved stage config, JSON
+  inputs          JSON {role: {"path": ..., "sha256": ...} or {"scene_id"/"model_id": ...}}
+  scene_id        sha256 of the source PLY bytes
+  model_id        sha256 of the weights, where a network ran
+
+Per-query groups are nested on '/' as hloc does (``seq-01/frame-000000.color.png`` is a group ``frame-...``
+inside ``seq-01``) and carry the attribute ``query_name``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+from ..errors import InputError
+from .atomic import atomic_path
+from .hashcache import sha256_file
+
+SCHEMA_VERSION = 1
+REQUIRED = {
+    "scene": ["gaussians/means", "gaussians/quats_wxyz", "gaussians/scales", "gaussians/opacities",
+              "gaussians/sh", "gaussians/source_index"],
+    "scene_features": ["points", "features"],
+    "matches": [],
+    "poses": [],
+}
+
+
+class ArtifactError(InputError):
+    """An artifact that is missing, not HDF5, of another format or version, or incomplete."""
+
+
+def file_input(path: str | Path, sha256: str | None = None) -> dict:
+    path = Path(path)
+    return {"path": str(path.resolve()), "sha256": sha256 or sha256_file(path)}
+
+
+def _version() -> str:
+    from .. import __version__
+
+    return __version__
+
+
+def write_h5(path: str | Path, fmt: str, *, config: dict, inputs: dict, scene_id: str,
+             fill: Callable[["h5py.File"], None], model_id: str | None = None) -> Path:
+    """Write an artifact atomically: root attributes, then ``fill(file)`` adds the datasets."""
+    import h5py
+
+    if fmt not in REQUIRED:
+        raise ValueError(f"unknown artifact format {fmt!r}")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = fmt
+            f.attrs["schema_version"] = SCHEMA_VERSION
+            f.attrs["gsvisloc_version"] = _version()
+            f.attrs["config"] = json.dumps(config, sort_keys=True)
+            f.attrs["inputs"] = json.dumps(inputs, sort_keys=True)
+            f.attrs["scene_id"] = scene_id
+            if model_id is not None:
+                f.attrs["model_id"] = model_id
+            fill(f)
+    return path
+
+
+def open_h5(path: str | Path, fmt: str, *, scene_id: str | None = None) -> "h5py.File":
+    """Open an artifact for reading after checking format, version, required datasets and scene_id.
+
+    Raises ArtifactError with one line naming the file and the fault.
+    """
+    import h5py
+
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"no such {fmt} file", path)
+    if not h5py.is_hdf5(path):
+        raise ArtifactError(f"not an HDF5 file (expected a gsvisloc {fmt} artifact)", path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ArtifactError(f"cannot open HDF5 file ({e})", path) from None
+    try:
+        got = _attr(f, "format")
+        if got != fmt:
+            raise ArtifactError(f"is a {got or 'non-gsvisloc'} file, expected format {fmt!r}", path)
+        version = int(f.attrs.get("schema_version", -1))
+        if not 1 <= version <= SCHEMA_VERSION:
+            raise ArtifactError(f"schema_version {version} is not supported (this gsvisloc reads 1..{SCHEMA_VERSION})", path)
+        for key in ("config", "inputs", "scene_id"):
+            if key not in f.attrs:
+                raise ArtifactError(f"root attribute {key!r} is missing", path)
+        missing = [d for d in REQUIRED[fmt] if not isinstance(f.get(d), h5py.Dataset)]
+        if missing:
+            raise ArtifactError(f"incomplete {fmt} file: missing datasets {', '.join(missing)}", path)
+        if scene_id is not None and _attr(f, "scene_id") != scene_id:
+            raise ArtifactError(f"scene_id {_attr(f, 'scene_id')[:12]}… does not match the scene in use "
+                                f"({scene_id[:12]}…): files from different scenes", path)
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def _attr(f, key: str) -> str:
+    v = f.attrs.get(key, "")
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def read_meta(f: "h5py.File") -> dict:
+    """Root attributes of an open artifact, with config and inputs parsed."""
+    meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    for key in ("config", "inputs"):
+        if key in meta:
+            meta[key] = json.loads(meta[key])
+    return meta
+
+
+def is_up_to_date(path: str | Path, fmt: str, config: dict, inputs: dict) -> bool:
+    """Whether ``path`` is a valid artifact made from the same config and inputs (then a stage may skip).
+
+    False when it does not exist. An existing file that is invalid or was made otherwise is an InputError
+    telling the user to pass --overwrite: an output is never replaced silently.
+    """
+    path = Path(path)
+    if not path.exists():
+        return False
+    try:
+        with open_h5(path, fmt) as f:
+            meta = read_meta(f)
+    except ArtifactError as e:
+        raise InputError(f"exists and is not a valid {fmt} artifact ({str(e).split(': ', 1)[-1]}); "
+                         "pass --overwrite to replace it", path) from None
+    same_inputs = _input_ids(meta["inputs"]) == _input_ids(inputs)
+    if meta["config"] != json.loads(json.dumps(config, sort_keys=True)) or not same_inputs:
+        raise InputError("exists but was made from other inputs or settings; pass --overwrite to replace it", path)
+    return True
+
+
+def _input_ids(inputs: dict) -> dict:
+    """Inputs without their paths: a moved but identical file is the same input."""
+    return {k: {kk: vv for kk, vv in v.items() if kk != "path"} if isinstance(v, dict) else v
+            for k, v in inputs.items()}
+
+
+def query_group(f: "h5py.File", name: str) -> "h5py.Group":
+    """The group of one query (created, nested on '/'); fails if it exists already."""
+    if not name or name.startswith("/") or any(c.isspace() for c in name):
+        raise InputError(f"query name {name!r} must be a relative path without whitespace")
+    g = f.create_group(name)
+    g.attrs["query_name"] = name
+    return g
+
+
+def query_names(f: "h5py.File") -> list[str]:
+    """Names of all query groups in an open artifact, sorted."""
+    import h5py
+
+    names = []
+
+    def visit(_, obj):
+        if isinstance(obj, h5py.Group) and "query_name" in obj.attrs:
+            names.append(_attr(obj, "query_name"))
+
+    f.visititems(visit)
+    return sorted(names)
