@@ -1,0 +1,30 @@
+"""Shared fixtures. Real data lives in ../shared/data beside the checkout; tests that need it skip without it."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("GSVISLOC_SHARED_DATA", ROOT.parent / "shared" / "data"))
+GUITAR = SHARED_DATA / "real-3dgs" / "guitar" / "guitar.ply"
+SH3_FIXTURE = SHARED_DATA / "real-3dgs" / "sh3-fixture" / "point_cloud_iter7000.ply"
+
+
+def need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"real data not found: {path}")
+    return path
+
+
+@pytest.fixture(autouse=True)
+def _private_hash_cache(tmp_path_factory, monkeypatch):
+    """Every test gets its own sha256 cache, so that no test reads another's (or the user's) entries."""
+    monkeypatch.setenv("GSVISLOC_CACHE_DIR", str(tmp_path_factory.mktemp("hashcache")))
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
