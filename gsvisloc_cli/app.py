@@ -32,6 +32,7 @@ QuietOpt = typer.Option(False, "--quiet", "-q", help="No tables or progress on s
 JsonOpt = typer.Option(False, "--json", help="Print a machine-readable summary on stdout.")
 DebugOpt = typer.Option(False, "--debug", help="Show the traceback of an internal error.")
 OverwriteOpt = typer.Option(False, "--overwrite", help="Replace an existing output instead of skipping it.")
+DeviceOpt = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda.")
 
 
 def _fail(command: str, message: str, code: int) -> None:
@@ -78,6 +79,7 @@ def _main(version: bool = typer.Option(False, "--version", callback=_version, is
 
 
 # The commands live one module per stage (cmd_*.py) and register themselves on ``app``.
+from . import cmd_match  # noqa: E402,F401
 from . import cmd_prep_gs  # noqa: E402,F401
 
 

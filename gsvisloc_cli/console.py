@@ -13,6 +13,11 @@ from rich.table import Table
 err = Console(stderr=True, highlight=False)
 
 
+def warn(message: str) -> None:
+    """One warning line on stderr (never wrapped, so that logs can be grepped)."""
+    err.print(f"[yellow]warning:[/] {message}", soft_wrap=True)
+
+
 def print_json(data) -> None:
     sys.stdout.write(json.dumps(data, indent=2, default=_default) + "\n")
     sys.stdout.flush()
@@ -38,6 +43,17 @@ def progress_bar(description: str, enabled: bool = True) -> Iterator[Callable[[i
             prog.update(task, completed=done, total=total)
 
         yield update
+
+
+def kv_table(title: str, rows: dict) -> Table:
+    """A two-column key/value table; rows whose value is empty are left out."""
+    t = Table(title=title, title_justify="left", show_header=False, box=None, pad_edge=False)
+    t.add_column(style="bold")
+    t.add_column()
+    for k, v in rows.items():
+        if v not in ("", None):
+            t.add_row(k, str(v))
+    return t
 
 
 def scene_table(s: dict) -> Table:

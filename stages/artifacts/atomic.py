@@ -29,6 +29,12 @@ def remove_stale_temps(path: Path) -> None:
             tmp.unlink()
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -48,6 +54,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp = temp_path_for(path)
     try:
         yield tmp
+        if tmp.exists():  # some writers (safetensors, tempfile users) create 0600 files: use the umask
+            os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

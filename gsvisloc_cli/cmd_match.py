@@ -1,0 +1,99 @@
+"""``gsvisloc encode-scene`` and ``gsvisloc match``."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .app import DebugOpt, DeviceOpt, JsonOpt, OverwriteOpt, QuietOpt, app, guarded
+
+ModelOpt = typer.Option(..., "--model", "-m", help="Model checkpoint: NAME.safetensors with NAME.json beside it.")
+
+
+@app.command("encode-scene")
+@guarded("encode-scene")
+def encode_scene_cmd(
+    scene: Path = typer.Argument(..., metavar="SCENE_H5", help="scene.h5 written by prep-gs."),
+    model: Path = ModelOpt,
+    output: Path = typer.Option(..., "--output", "-o", help="The scene_feats.h5 to write."),
+    seed: int = typer.Option(0, help="Seed of the subsample to the model's number of Gaussians."),
+    device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
+    debug: bool = DebugOpt,
+):
+    """Encode the Gaussians once with the KPConv scene encoder (query-independent, cached)."""
+    from stages import encode_scene
+
+    from .console import err, kv_table, print_json
+
+    existed = output.exists()
+    path = encode_scene.run(encode_scene.EncodeConfig(seed=seed, device=device), scene, model, output,
+                            overwrite=overwrite)
+    s = encode_scene.summary(path)
+    s["skipped"] = existed and not overwrite
+    if not quiet:
+        err.print(kv_table(f"scene features {path}", {
+            "scene_id": s["scene_id"][:16] + "…", "model_id": s["model_id"][:16] + "…",
+            "Gaussians encoded": f"{s['num_gaussians_used']:,}", "points (N_g)": f"{s['num_points']:,}",
+            "feature dim": s["feature_dim"], "voxel sizes": ", ".join(f"{v:.4g}" for v in s["voxels"]),
+            "skipped (up to date)": s["skipped"], "notes": s["notes"]}))
+    if json_out:
+        print_json(s)
+
+
+@app.command("match")
+@guarded("match")
+def match_cmd(
+    scene: Path = typer.Option(..., "--scene", help="scene_feats.h5, scene.h5, or a 3DGS .ply/.splat/INRIA "
+                                                    "folder (earlier stages then run, cached beside the output)."),
+    query: Optional[Path] = typer.Option(None, "--query", help="One query image."),
+    camera: Optional[str] = typer.Option(None, "--camera", help="Its camera, 'MODEL W H params...' (else EXIF "
+                                                                "focal length, else a 60 degree field of view)."),
+    queries: Optional[Path] = typer.Option(None, "--queries", help="hloc query list: 'name MODEL W H params...'."),
+    images: Optional[Path] = typer.Option(None, "--images", help="Folder the query names are relative to."),
+    model: Path = ModelOpt,
+    output: Path = typer.Option(..., "--output", "-o", help="The matches.h5 to write (resumable)."),
+    threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
+    image_size: Optional[str] = typer.Option(None, help="Network input WxH (default: the model's, e.g. 480x480)."),
+    shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
+    device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
+    debug: bool = DebugOpt,
+):
+    """Match query images against the scene: 3D-2D correspondences in original-image pixels."""
+    from stages import match
+    from stages.errors import InputError
+    from stages.geometry import read_queries
+    from stages.images import single_query_camera
+
+    from .console import err, kv_table, print_json, progress_bar, warn
+
+    if (query is None) == (queries is None):
+        raise InputError("give exactly one of --query IMG or --queries LIST --images DIR")
+    if query is not None:
+        cam, warning = single_query_camera(query, camera)
+        if warning and not quiet:
+            warn(warning)
+        qdict, folder = {query.name: cam}, query.parent
+    else:
+        if images is None:
+            raise InputError("--queries needs --images DIR (the folder its names are relative to)")
+        if camera:
+            raise InputError("--camera is for --query; a query list carries its own cameras")
+        qdict, folder = read_queries(queries), images
+    w = h = None
+    if image_size:
+        try:
+            w, h = (int(v) for v in image_size.lower().split("x"))
+        except ValueError:
+            raise InputError(f"--image-size {image_size!r}: expected WxH, e.g. 480x480") from None
+    cfg = match.MatchConfig(threshold=threshold, image_width=w, image_height=h, device=device)
+    with progress_bar("matching queries", enabled=not quiet) as update:
+        path = match.run(cfg, scene, qdict, folder, model, output, overwrite=overwrite,
+                         shard=match.parse_shard(shard), progress=update)
+    s = match.summary(path)
+    if not quiet:
+        err.print(kv_table(f"matches {path}", {
+            "queries": s["num_queries"], "median matches per query": f"{s['median_matches']:.0f}",
+            "scene_id": s["scene_id"][:16] + "…", "model_id": s["model_id"][:16] + "…"}))
+    if json_out:
+        print_json(s)

@@ -1,0 +1,160 @@
+"""Stage ``match``: query images + an encoded scene -> matches.h5 (pixel-level 3D-2D correspondences).
+
+Per query group: ``keypoints (M, 2)`` float32 in original-image pixels (pixel centres at +0.5),
+``points3D (M, 3)`` float32 scene coordinates, ``scores (M,)`` coarse confidence, ``point_ids (M,)`` rows of
+scene_feats' /points, ``variance (M,)`` of the fine heatmap (original pixels squared), and the attribute
+``camera`` (``MODEL W H params...``). The network's resize is undone before anything is written.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    threshold: float | None = None      # theta_c; None: the model's (paper 0.3)
+    image_width: int | None = None      # network input size; None: the model's (paper 480x480)
+    image_height: int | None = None
+    device: str = "auto"
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d.pop("device")
+        return d
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """``K/N`` (0 <= K < N) -> (K, N): this run takes every N-th query by sorted name, starting at K."""
+    if not text:
+        return None
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise InputError(f"--shard {text!r}: expected K/N with integers, e.g. 0/4") from None
+    if not (n >= 1 and 0 <= k < n):
+        raise InputError(f"--shard {text!r}: need 0 <= K < N")
+    return k, n
+
+
+def select_shard(names: list[str], shard: tuple[int, int] | None) -> list[str]:
+    names = sorted(names)
+    return names if shard is None else names[shard[0]::shard[1]]
+
+
+def resolve_scene_features(scene: str | Path, model: str | Path, cache_dir: Path, stem: str, model_id: str,
+                           device: str, overwrite: bool = False) -> Path:
+    """A scene_feats.h5 for ``scene`` (.ply / .splat / INRIA folder / scene.h5 / scene_feats.h5), running
+    prep-gs and encode-scene into ``cache_dir`` when given raw inputs."""
+    import h5py
+
+    from . import encode_scene, prep_gs
+    from .nets.weights import checkpoint_paths
+
+    scene = Path(scene)
+    fmt = None
+    if scene.is_file() and h5py.is_hdf5(scene):
+        with h5py.File(scene, "r") as f:
+            fmt = f.attrs.get("format")
+            fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+        if fmt not in ("scene", "scene_features"):
+            raise InputError(f"is a {fmt or 'non-gsvisloc'} HDF5 file; --scene takes a 3DGS .ply, scene.h5 or "
+                             "scene_feats.h5", scene)
+    if fmt == "scene_features":
+        feats = encode_scene.load_features(scene)
+        if feats["model_id"] != model_id:
+            raise InputError("was encoded with another model than --model; rerun encode-scene or pass scene.h5",
+                             scene)
+        return scene
+    scene_h5 = scene
+    if fmt is None:  # a raw 3DGS: prep-gs with the opacity filter the model was trained with
+        cfg = json.loads(checkpoint_paths(model)[1].read_text())["model"]
+        scene_h5 = cache_dir / f"{stem}_scene.h5"
+        prep_gs.run(prep_gs.PrepConfig(min_opacity=cfg["min_opacity"], max_gaussians=100_000), scene, scene_h5,
+                    overwrite=overwrite)
+    out = cache_dir / f"{stem}_scene_feats.h5"
+    return encode_scene.run(encode_scene.EncodeConfig(device=device), scene_h5, model, out, overwrite=overwrite)
+
+
+def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path,
+        output: str | Path, overwrite: bool = False, shard: tuple[int, int] | None = None,
+        progress: Callable[[int, int], None] | None = None) -> Path:
+    """Match every query (``{name: pycolmap.Camera}``, images under ``images``) against the scene."""
+    import torch
+
+    from .artifacts import BatchWriter
+    from .devices import resolve_device
+    from .encode_scene import load_features
+    from .geometry import camera_to_text
+    from .images import read_rgb
+    from .nets.weights import load_model
+
+    output, images = Path(output), Path(images)
+    device = resolve_device(config.device)
+    net, model_id = load_model(model, device)
+    feats_path = resolve_scene_features(scene, model, output.parent, output.stem, model_id, config.device)
+    sf = load_features(feats_path)
+    W = config.image_width or net.cfg.image_width
+    H = config.image_height or net.cfg.image_height
+    if W % 8 or H % 8:
+        raise InputError(f"network image size {W}x{H} must be a multiple of 8")
+    names = select_shard(list(queries), shard)
+    cfg_json = {**config.to_json(), "model": net.cfg.to_json()}
+    inputs = {"scene_features": {"path": str(feats_path.resolve()), "scene_id": sf["scene_id"],
+                                 "model_id": sf["model_id"]},
+              "queries": {"count": len(names), "sha256": hashlib.sha256(
+                  "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
+    points = torch.as_tensor(sf["points"], device=device)
+    feats = torch.as_tensor(sf["features"], device=device)
+    centre = torch.as_tensor(sf["pe_centre"], dtype=torch.float32, device=device)
+    with BatchWriter(output, "matches", config=cfg_json, inputs=inputs, scene_id=sf["scene_id"],
+                     model_id=model_id, overwrite=overwrite) as writer:
+        todo = [n for n in names if n not in writer.done]
+        for done, name in enumerate(todo, 1):
+            cam = queries[name]
+            rgb = read_rgb(images / name)
+            h, w = rgb.shape[:2]
+            if (w, h) != (cam.width, cam.height):
+                raise InputError(f"image is {w}x{h} but its camera says {cam.width}x{cam.height}", images / name)
+            with torch.no_grad():
+                out = net(_to_tensor(rgb, W, H, device), points, feats, centre, sf["pe_extent"],
+                          threshold=config.threshold)
+            sx, sy = w / W, h / H  # network pixels -> original pixels (edges at integers in both)
+            kp = out["xy"].cpu().numpy() * np.array([sx, sy], np.float32)
+            writer.add(name, {
+                "keypoints": kp.astype(np.float32),
+                "points3D": out["points3d"].cpu().numpy().astype(np.float32),
+                "scores": out["mconf"].cpu().numpy().astype(np.float32),
+                "point_ids": out["j"].cpu().numpy().astype(np.int64),
+                "variance": (out["var"].cpu().numpy() * sx * sy).astype(np.float32),
+            }, {"camera": camera_to_text(cam), "image_size": [w, h], "network_size": [W, H]})
+            if progress:
+                progress(done, len(todo))
+    return output
+
+
+def _to_tensor(rgb_HW3: np.ndarray, W: int, H: int, device) -> "torch.Tensor":
+    import cv2
+    import torch
+
+    interp = cv2.INTER_AREA if rgb_HW3.shape[1] > W else cv2.INTER_LINEAR
+    img = cv2.resize(rgb_HW3, (W, H), interpolation=interp)
+    return torch.from_numpy(img).to(device).permute(2, 0, 1)[None].float() / 255.0  # (1, 3, H, W)
+
+
+def summary(path: str | Path) -> dict:
+    from .artifacts import open_h5, query_names
+
+    with open_h5(path, "matches") as f:
+        names = query_names(f)
+        counts = {n: int(f[n]["keypoints"].shape[0]) for n in names}
+        return {"output": str(path), "scene_id": str(f.attrs["scene_id"]), "model_id": str(f.attrs["model_id"]),
+                "num_queries": len(names), "matches_per_query": counts,
+                "median_matches": float(np.median(list(counts.values()))) if counts else 0.0}

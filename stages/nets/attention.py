@@ -1,0 +1,88 @@
+"""3D-2D feature alignment: LoFTR-style interleaved self- and cross-attention with positional encodings."""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def sine_encoding_2d(dim: int, h: int, w: int, device=None) -> torch.Tensor:
+    """LoFTR's 2D sine positional encoding for an h x w grid: (dim, h, w); dim a multiple of 4."""
+    y = torch.arange(h, device=device, dtype=torch.float32)[:, None].expand(h, w)
+    x = torch.arange(w, device=device, dtype=torch.float32)[None, :].expand(h, w)
+    div = torch.exp(torch.arange(0, dim // 2, 2, device=device).float() * (-math.log(10000.0) / (dim // 2)))
+    div = div[:, None, None]  # (dim/4, 1, 1)
+    pe = torch.zeros(dim, h, w, device=device)
+    pe[0::4] = torch.sin(x[None] * div)
+    pe[1::4] = torch.cos(x[None] * div)
+    pe[2::4] = torch.sin(y[None] * div)
+    pe[3::4] = torch.cos(y[None] * div)
+    return pe
+
+
+class PointEncoding(nn.Module):
+    """Learned encoding of xyz normalised by the scene's robust bounds: MLP((xyz - centre) / extent)."""
+
+    def __init__(self, dim: int, hidden: int = 64):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
+                                 nn.ReLU(inplace=True), nn.Linear(hidden, dim))
+
+    def forward(self, xyz_N3: torch.Tensor, centre_3: torch.Tensor, extent: float) -> torch.Tensor:
+        return self.mlp((xyz_N3 - centre_3) / extent)  # (N, dim)
+
+
+def linear_attention(q, k, v, eps: float = 1e-6):
+    """Katharopoulos et al. linear attention with the elu + 1 feature map. (B, L, H, D) -> (B, L, H, D)."""
+    q, k = F.elu(q) + 1, F.elu(k) + 1
+    kv = torch.einsum("bshd,bshv->bhdv", k, v / v.shape[1])  # (B, H, D, D)
+    z = 1.0 / (torch.einsum("blhd,bhd->blh", q, k.sum(1)) + eps)  # (B, L, H)
+    return torch.einsum("blhd,bhdv,blh->blhv", q, kv, z) * v.shape[1]
+
+
+def full_attention(q, k, v):
+    """Softmax attention through torch SDPA. (B, L, H, D) -> (B, L, H, D)."""
+    return F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)).transpose(1, 2)
+
+
+class AttentionLayer(nn.Module):
+    """One LoFTR encoder layer: message = attn(x, source); x + norm(mlp([x, norm(merge(message))]))."""
+
+    def __init__(self, dim: int, heads: int, backend: str):
+        super().__init__()
+        if backend not in ("linear", "full"):
+            raise ValueError(f"attention backend {backend!r}: expected 'linear' or 'full'")
+        self.heads, self.backend = heads, backend
+        self.q, self.k, self.v = (nn.Linear(dim, dim, bias=False) for _ in range(3))
+        self.merge = nn.Linear(dim, dim, bias=False)
+        self.mlp = nn.Sequential(nn.Linear(2 * dim, 2 * dim, bias=False), nn.ReLU(inplace=True),
+                                 nn.Linear(2 * dim, dim, bias=False))
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+
+    def forward(self, x_BLC: torch.Tensor, source_BSC: torch.Tensor) -> torch.Tensor:
+        B, L, C = x_BLC.shape
+        h = self.heads
+        q = self.q(x_BLC).view(B, L, h, C // h)
+        k = self.k(source_BSC).view(B, -1, h, C // h)
+        v = self.v(source_BSC).view(B, -1, h, C // h)
+        attn = linear_attention if self.backend == "linear" else full_attention
+        msg = self.norm1(self.merge(attn(q, k, v).reshape(B, L, C)))
+        return x_BLC + self.norm2(self.mlp(torch.cat([x_BLC, msg], -1)))
+
+
+class Aligner(nn.Module):
+    """``pairs`` x (self, cross) layers over image tokens (B, L, C) and scene tokens (B, S, C)."""
+
+    def __init__(self, dim: int, heads: int, pairs: int, backend: str):
+        super().__init__()
+        self.layers = nn.ModuleList(AttentionLayer(dim, heads, backend) for _ in range(2 * pairs))
+
+    def forward(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        for i, layer in enumerate(self.layers):
+            if i % 2 == 0:  # self
+                img_BLC, pts_BSC = layer(img_BLC, img_BLC), layer(pts_BSC, pts_BSC)
+            else:  # cross: both sides read the other's features from before this layer
+                img_BLC, pts_BSC = layer(img_BLC, pts_BSC), layer(pts_BSC, img_BLC)
+        return img_BLC, pts_BSC

@@ -1,0 +1,75 @@
+"""Model configuration: a frozen dataclass with named presets (a misspelled key is an error)."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "paper"
+    # image side
+    backbone: str = "convformer_b36"
+    image_width: int = 480  # queries are resized to this (aspect not kept, as in the paper)
+    image_height: int = 480
+    coarse_dim: int = 512   # C_c
+    fine_dim: int = 128     # C_f
+    # scene side
+    num_gaussians: int = 100_000  # after the opacity filter, uniformly subsampled
+    min_opacity: float = 0.9
+    kp_dims: tuple[int, int, int] = (128, 256, 512)
+    kp_groups: int = 32
+    num_points: int = 8192   # target N_g: the last stage's voxel size is chosen to give about this many points
+    conv_radius: float = 2.5  # KPConv radius in voxels of each stage
+    max_neighbors: tuple[int, int, int] = (32, 32, 32)
+    # alignment and matching
+    attn_heads: int = 8
+    attn_pairs: int = 4      # (self, cross) pairs
+    attn_backend: str = "full"  # full (SDPA) | linear
+    temperature: float = 0.1
+    threshold: float = 0.3   # theta_c
+    window: int = 5          # fine window w
+    fine_heads: int = 4
+
+    def __post_init__(self):
+        if self.attn_backend not in ("full", "linear"):
+            raise ValueError(f"attn_backend {self.attn_backend!r}: expected 'full' or 'linear'")
+        if self.image_width % 8 or self.image_height % 8:
+            raise ValueError(f"image size {self.image_width}x{self.image_height} must be a multiple of 8")
+        if self.coarse_dim % self.attn_heads or self.fine_dim % self.fine_heads:
+            raise ValueError("feature dims must be divisible by the number of heads")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> "ModelConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown model config keys: {', '.join(sorted(unknown))}")
+        data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**data)
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_json(), sort_keys=True)
+
+    def with_(self, **changes) -> "ModelConfig":
+        return replace(self, **changes)
+
+
+PRESETS = {
+    # the paper's numbers (section 4, implementation details)
+    "paper": ModelConfig(),
+    # sized for a 2-core CPU: a smaller backbone (convformer_s18: 0.09 s vs 0.74 s for b36 at 480x480 here),
+    # half the widths, a quarter of the scene tokens, linear attention
+    "cpu": ModelConfig(name="cpu", backbone="convformer_s18", coarse_dim=256, fine_dim=64, num_gaussians=30_000,
+                       kp_dims=(64, 128, 256), kp_groups=16, num_points=2048, max_neighbors=(24, 24, 24),
+                       attn_heads=8, attn_pairs=4, attn_backend="linear", fine_heads=4),
+}
+
+
+def preset(name: str) -> ModelConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,95 @@
+"""Coarse matching (dual-softmax + mutual nearest neighbours) and fine matching (window heatmap expectation).
+
+Coordinates: a coarse cell (cx, cy) of stride 8 covers network-image pixels [8cx, 8cx + 8) x [8cy, 8cy + 8);
+a fine pixel f of stride 2 has its centre at 2f + 1. The w x w fine window of a coarse cell starts at fine
+pixel 4cx (so for w = 5 it covers image x in [8cx, 8cx + 10)).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .attention import AttentionLayer
+
+
+def dual_softmax(sim_BLS: torch.Tensor, mask_BS: torch.Tensor | None = None) -> torch.Tensor:
+    """S = softmax over image cells x softmax over scene points, (B, L, S); masked points get 0."""
+    if mask_BS is not None:
+        sim_BLS = sim_BLS.masked_fill(~mask_BS[:, None, :], float("-inf"))
+    out = F.softmax(sim_BLS, 1) * F.softmax(sim_BLS, 2)
+    return out.nan_to_num(0.0) if mask_BS is not None else out
+
+
+def mutual_nearest(conf_BLS: torch.Tensor, threshold: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(b, i, j) of entries that are the maximum of their row and column and >= threshold."""
+    mask = conf_BLS >= threshold
+    mask &= conf_BLS == conf_BLS.max(2, keepdim=True).values
+    mask &= conf_BLS == conf_BLS.max(1, keepdim=True).values
+    b, i, j = torch.nonzero(mask, as_tuple=True)
+    return b, i, j
+
+
+class CoarseMatching(nn.Module):
+    """Project both token sets to a shared space, cosine similarity / temperature, dual-softmax, MNN >= theta_c."""
+
+    def __init__(self, dim: int, temperature: float = 0.1, threshold: float = 0.3):
+        super().__init__()
+        self.proj_img = nn.Linear(dim, dim)
+        self.proj_pts = nn.Linear(dim, dim)
+        self.temperature, self.threshold = temperature, threshold
+
+    def confidence(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor, mask_BS=None) -> torch.Tensor:
+        a = F.normalize(self.proj_img(img_BLC), dim=-1)
+        b = F.normalize(self.proj_pts(pts_BSC), dim=-1)
+        return dual_softmax(torch.einsum("blc,bsc->bls", a, b) / self.temperature, mask_BS)  # (B, L, S)
+
+    def forward(self, img_BLC, pts_BSC, mask_BS=None, threshold: float | None = None):
+        conf = self.confidence(img_BLC, pts_BSC, mask_BS)
+        b, i, j = mutual_nearest(conf, self.threshold if threshold is None else threshold)
+        return conf, b, i, j, conf[b, i, j]
+
+
+def window_coords(window: int, device=None) -> torch.Tensor:
+    """Offsets of the w x w window's fine-pixel centres from the coarse cell's corner, image pixels: (w*w, 2)."""
+    d = torch.arange(window, device=device, dtype=torch.float32) * 2 + 1
+    yy, xx = torch.meshgrid(d, d, indexing="ij")
+    return torch.stack([xx.reshape(-1), yy.reshape(-1)], -1)
+
+
+class FineMatching(nn.Module):
+    """Per coarse match: self-attention over the w x w fine window, heatmap of dot products with the
+    linearly mapped 3D feature, expected location and total variance (image pixels of the network input)."""
+
+    def __init__(self, coarse_dim: int, fine_dim: int, window: int = 5, heads: int = 4):
+        super().__init__()
+        self.window = window
+        self.attn = AttentionLayer(fine_dim, heads, "full")
+        self.proj3d = nn.Linear(coarse_dim, fine_dim)
+
+    def windows(self, fine_BCHW: torch.Tensor, b_ids: torch.Tensor, i_ids: torch.Tensor) -> torch.Tensor:
+        """(M, w*w, C_f) fine features of each match's window."""
+        w = self.window
+        pad = w - 4  # windows start at 4 * cx and are w wide: the last needs w - 4 extra fine pixels
+        x = F.pad(fine_BCHW, (0, max(pad, 0), 0, max(pad, 0)))
+        cols = F.unfold(x, kernel_size=w, stride=4)  # (B, C*w*w, Hc*Wc)
+        B, _, L = cols.shape
+        return cols.view(B, -1, w * w, L)[b_ids, :, :, i_ids]  # (M, C, w*w)
+
+    def forward(self, fine_BCHW: torch.Tensor, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,
+                i_ids: torch.Tensor, coarse_w: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> expected (M, 2) xy and variance (M,) in network-image pixels."""
+        if len(b_ids) == 0:
+            z = fine_BCHW.new_zeros((0,))
+            return z.view(0, 2), z
+        win = self.windows(fine_BCHW, b_ids, i_ids)  # (M, C, w*w)
+        win = win.transpose(1, 2)  # (M, w*w, C)
+        win = self.attn(win, win)
+        f3d = self.proj3d(pts_feat_MC)  # (M, C)
+        logits = torch.einsum("mkc,mc->mk", win, f3d) / win.shape[-1] ** 0.5  # (M, w*w)
+        heat = F.softmax(logits, -1)
+        offs = window_coords(self.window, fine_BCHW.device)  # (w*w, 2)
+        corner = torch.stack([i_ids % coarse_w, i_ids // coarse_w], -1).float() * 8  # (M, 2)
+        mean = corner + heat @ offs  # (M, 2)
+        var = (heat[:, :, None] * (offs[None] - (mean - corner)[:, None]) ** 2).sum((1, 2))  # (M,)
+        return mean, var

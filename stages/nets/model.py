@@ -1,0 +1,103 @@
+"""GSVisLoc: KPConv scene encoder + ConvFormer image encoder, 3D-2D alignment, coarse and fine matching.
+
+What each step adds (B images, L = H/8 * W/8 image tokens, S = N_g scene tokens):
+  encode_scene  Gaussians (N, 57 features) -> points Q (S, 3), features F_s (S, C_c)   [query-independent]
+  image         image (B, 3, H, W) -> coarse (B, C_c, H/8, W/8) + 2D sine PE, fine (B, C_f, H/2, W/2)
+  align         (B, L, C_c), (B, S, C_c) + learned PE of normalised xyz -> aligned tokens, same shapes
+  coarse        dual-softmax confidence (B, L, S), mutual nearest neighbours >= theta_c -> (b, i, j)
+  fine          per match: w x w window self-attention, heatmap -> expected xy (M, 2) and variance (M,)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from ..gaussians.model import SH_C0, Gaussians
+from .attention import Aligner, PointEncoding, sine_encoding_2d
+from .config import ModelConfig
+from .image import ImageEncoder
+from .kpconv import KPFCNNEncoder
+from .matching import CoarseMatching, FineMatching
+from .pointops import Pyramid, build_pyramid, voxel_for_count
+
+IN_DIM = 1 + 1 + 48 + 4 + 3  # constant, opacity, SH (degree 3, zero-padded), quaternion, log-scale
+
+
+def gaussian_features(g: Gaussians, voxel0: float) -> np.ndarray:
+    """(N, 57) float32 encoder input; each group scaled to about unit range so that none dominates.
+
+    constant 1 | 2 * (opacity - 0.5) | 2 * (DC colour - 0.5) (3) and 2 * SH_C0 * higher SH (45), zero-padded
+    to degree 3 | unit quaternion with w >= 0 (4) | log(scale / voxel0) / 2 (3, unit-free).
+    """
+    n, k = len(g), g.sh_NK3.shape[1]
+    sh = np.zeros((n, 16, 3), np.float32)
+    sh[:, 0] = 2.0 * (SH_C0 * g.sh_NK3[:, 0] + 0.5 - 0.5)
+    sh[:, 1:k] = 2.0 * SH_C0 * g.sh_NK3[:, 1:]
+    q = g.quats_N4 * np.where(g.quats_N4[:, :1] < 0, -1.0, 1.0).astype(np.float32)
+    log_s = np.log(np.maximum(g.scales_N3, 1e-12) / voxel0) / 2.0
+    return np.concatenate([np.ones((n, 1)), 2.0 * (g.opacities_N[:, None] - 0.5), sh.reshape(n, 48), q, log_s],
+                          1).astype(np.float32)
+
+
+@dataclass
+class SceneInput:
+    """One scene ready for the encoder (numpy/scipy preprocessing done)."""
+
+    features_NF: np.ndarray
+    pyramid: Pyramid
+    centre_3: np.ndarray   # robust centre of the means (1st/99th percentile box)
+    extent: float          # diagonal of that box: the unit of the 3D positional encoding
+
+    def torch(self, device) -> dict:
+        T = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
+        p = self.pyramid
+        return dict(feats=T(self.features_NF), points=[T(x) for x in p.points], neighbors=[T(x) for x in p.neighbors],
+                    pools=[T(x) for x in p.pools], lengths=[x.tolist() for x in p.lengths], radii=list(p.radii))
+
+
+def prepare_scene(g: Gaussians, cfg: ModelConfig, seed: int = 0) -> SceneInput:
+    """Subsample to cfg.num_gaussians (seeded), choose voxel sizes for about cfg.num_points final points."""
+    if len(g) > cfg.num_gaussians:
+        rows = np.sort(np.random.default_rng(seed).choice(len(g), cfg.num_gaussians, replace=False))
+        g = g.subset(rows)
+    final_voxel = voxel_for_count(g.means_N3, cfg.num_points)
+    pyr = build_pyramid(g.means_N3, np.array([len(g)]), 3, final_voxel, cfg.conv_radius, list(cfg.max_neighbors))
+    lo, hi = np.percentile(g.means_N3, [1, 99], axis=0)
+    extent = float(np.linalg.norm(hi - lo)) or 1.0
+    return SceneInput(gaussian_features(g, pyr.voxels[0]), pyr, ((lo + hi) / 2).astype(np.float32), extent)
+
+
+class GSVisLoc(nn.Module):
+    def __init__(self, cfg: ModelConfig, backbone_weights=None):
+        super().__init__()
+        self.cfg = cfg
+        self.image_encoder = ImageEncoder(cfg.backbone, cfg.coarse_dim, cfg.fine_dim, backbone_weights)
+        self.scene_encoder = KPFCNNEncoder(IN_DIM, cfg.kp_dims, cfg.kp_groups)
+        self.scene_proj = nn.Linear(cfg.kp_dims[-1], cfg.coarse_dim)
+        self.point_pe = PointEncoding(cfg.coarse_dim)
+        self.aligner = Aligner(cfg.coarse_dim, cfg.attn_heads, cfg.attn_pairs, cfg.attn_backend)
+        self.coarse = CoarseMatching(cfg.coarse_dim, cfg.temperature, cfg.threshold)
+        self.fine = FineMatching(cfg.coarse_dim, cfg.fine_dim, cfg.window, cfg.fine_heads)
+
+    def encode_scene(self, scene: SceneInput) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> points Q (S, 3), features F_s (S, C_c) of one scene."""
+        t = scene.torch(next(self.parameters()).device)
+        f = self.scene_encoder(t["feats"], t["points"], t["neighbors"], t["pools"], t["lengths"], t["radii"])
+        return t["points"][-1], self.scene_proj(f)
+
+    def forward(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
+                centre_3: torch.Tensor, extent: float, threshold: float | None = None) -> dict:
+        """Match B images against one encoded scene. Coordinates are network-image pixels (edges at integers)."""
+        B, _, H, W = image_B3HW.shape
+        coarse, fine = self.image_encoder(image_B3HW)  # (B, C, H/8, W/8), (B, C_f, H/2, W/2)
+        hc, wc = coarse.shape[-2:]
+        img = (coarse + sine_encoding_2d(coarse.shape[1], hc, wc, coarse.device)[None]).flatten(2).transpose(1, 2)
+        pts = (feats_SC + self.point_pe(points_S3, centre_3, extent))[None].expand(B, -1, -1)  # (B, S, C)
+        img, pts = self.aligner(img, pts)  # (B, L, C), (B, S, C)
+        conf, b, i, j, mconf = self.coarse(img, pts, threshold=threshold)
+        xy, var = self.fine(fine, pts[b, j], b, i, wc)
+        return dict(conf=conf, b=b, i=i, j=j, mconf=mconf, xy=xy, var=var, points3d=points_S3[j],
+                    coarse_shape=(hc, wc))

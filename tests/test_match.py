@@ -1,0 +1,118 @@
+"""encode-scene and match end to end with random weights: well-formed outputs (accuracy belongs to training)."""
+import json
+import warnings
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from gsvisloc_cli.app import app
+from stages import encode_scene, match, prep_gs
+from stages.errors import InputError
+from stages.gaussians import write_ply
+from stages.gaussians.random import random_gaussians
+from stages.geometry import parse_camera, write_queries
+from stages.nets.config import preset
+from stages.nets.model import GSVisLoc
+from stages.nets.weights import save_model
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory):
+    cfg = preset("cpu").with_(num_gaussians=4000, num_points=300, image_width=160, image_height=120)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.manual_seed(0)
+        net = GSVisLoc(cfg)
+    return save_model(net, tmp_path_factory.mktemp("model") / "tiny.safetensors")
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scene")
+    g = random_gaussians(6000, 1, seed=3)
+    g.opacities_N[:] = np.maximum(g.opacities_N, 0.95)
+    ply = write_ply(d / "scene.ply", g)
+    rng = np.random.default_rng(0)
+    for name in ("a.png", "sub/b.png", "c.png"):
+        (d / "images" / name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(d / "images" / name), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    cam = parse_camera("PINHOLE 320 240 260 260 160 120")
+    write_queries(d / "queries.txt", {"a.png": cam, "sub/b.png": cam, "c.png": cam})
+    return d, ply, g
+
+
+def test_match_single_query_cli(tmp_path, scene, model_path):
+    d, ply, g = scene
+    out = tmp_path / "m.h5"
+    r = runner.invoke(app, ["match", "--scene", str(ply), "--query", str(d / "images" / "a.png"), "--camera",
+                            "PINHOLE 320 240 260 260 160 120", "--model", str(model_path), "-o", str(out),
+                            "--threshold", "0", "--json", "-q"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["num_queries"] == 1 and s["matches_per_query"]["a.png"] > 0
+    assert (tmp_path / "m_scene.h5").exists() and (tmp_path / "m_scene_feats.h5").exists()  # cached stages
+    lo, hi = g.means_N3.min(0), g.means_N3.max(0)
+    with h5py.File(out) as f:
+        grp = f["a.png"]
+        kp, X = grp["keypoints"][...], grp["points3D"][...]
+        assert kp.dtype == np.float32 and X.dtype == np.float32 and len(kp) == len(X) == len(grp["scores"])
+        # keypoints in original pixels (the network ran at 160x120)
+        assert (kp >= 0).all() and (kp[:, 0] <= 320).all() and (kp[:, 1] <= 240).all()
+        assert kp[:, 0].max() > 160 or kp[:, 1].max() > 120 or len(kp) < 5
+        assert (X >= lo - 1e-4).all() and (X <= hi + 1e-4).all()
+        assert grp.attrs["camera"].startswith("PINHOLE 320 240")
+        assert f.attrs["scene_id"] == h5py.File(tmp_path / "m_scene.h5").attrs["scene_id"]
+
+
+def test_match_batch_resume_and_shard(tmp_path, scene, model_path):
+    d, ply, _ = scene
+    sh = prep_gs.run(prep_gs.PrepConfig(), ply, tmp_path / "s.h5")
+    feats = encode_scene.run(encode_scene.EncodeConfig(), sh, model_path, tmp_path / "f.h5")
+    with h5py.File(feats) as f:
+        assert f["points"].shape[0] == f["features"].shape[0] and f["features"].shape[1] == 256
+        assert f.attrs["model_id"] and f.attrs["scene_id"] == h5py.File(sh).attrs["scene_id"]
+    from stages.geometry import read_queries
+
+    q = read_queries(d / "queries.txt")
+    cfg = match.MatchConfig(threshold=0.0)
+    out = match.run(cfg, feats, q, d / "images", model_path, tmp_path / "m.h5", shard=(1, 2))
+    assert match.summary(out)["num_queries"] == 1  # sorted: a.png, c.png, sub/b.png -> shard 1/2 = c.png
+    assert "c.png" in h5py.File(out)
+    with pytest.raises(InputError, match="other inputs or settings"):  # different query selection
+        match.run(cfg, feats, q, d / "images", model_path, tmp_path / "m.h5")
+    out = match.run(cfg, feats, q, d / "images", model_path, tmp_path / "all.h5")
+    s = match.summary(out)
+    assert s["num_queries"] == 3 and "sub" in h5py.File(out) and "b.png" in h5py.File(out)["sub"]
+    mtime = out.stat().st_mtime_ns
+    match.run(cfg, feats, q, d / "images", model_path, tmp_path / "all.h5")  # all done: nothing rewritten
+    assert out.stat().st_mtime_ns == mtime
+
+
+def test_match_bad_inputs(tmp_path, scene, model_path):
+    d, ply, _ = scene
+    base = ["match", "--scene", str(ply), "--model", str(model_path), "-o", str(tmp_path / "m.h5")]
+    r = runner.invoke(app, base)
+    assert r.exit_code == 2 and "exactly one of --query" in r.stderr
+    r = runner.invoke(app, base + ["--query", str(d / "images" / "a.png"), "--camera", "PINHOLE 640 480 1 1 1 1"])
+    assert r.exit_code == 2 and "image is 320x240 but --camera says 640x480" in r.stderr
+    r = runner.invoke(app, base + ["--query", str(d / "nope.png")])
+    assert r.exit_code == 2 and "no such image file" in r.stderr
+    r = runner.invoke(app, ["match", "--scene", str(ply), "--model", str(tmp_path / "x.safetensors"),
+                            "--query", str(d / "images" / "a.png"), "-o", str(tmp_path / "m.h5")])
+    assert r.exit_code == 2 and "model checkpoint file not found" in r.stderr
+
+
+def test_match_without_camera_warns_fov(tmp_path, scene, model_path):
+    d, ply, _ = scene
+    r = runner.invoke(app, ["match", "--scene", str(ply), "--query", str(d / "images" / "a.png"), "--model",
+                            str(model_path), "-o", str(tmp_path / "m.h5")])
+    assert r.exit_code == 0, r.output
+    assert "60 degree horizontal field of view" in r.stderr
+    cam = h5py.File(tmp_path / "m.h5")["a.png"].attrs["camera"].split()
+    assert cam[0] == "SIMPLE_PINHOLE" and float(cam[3]) == pytest.approx(160 / np.tan(np.radians(30)))

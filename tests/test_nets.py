@@ -1,0 +1,233 @@
+"""The network's blocks: shapes for both presets, and each op against a plain reference."""
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from stages.errors import InputError
+from stages.gaussians.random import random_gaussians
+from stages.nets.attention import Aligner, linear_attention, full_attention, sine_encoding_2d
+from stages.nets.config import PRESETS, ModelConfig, preset
+from stages.nets.kpconv import KPConv, kernel_points
+from stages.nets.matching import FineMatching, dual_softmax, mutual_nearest, window_coords
+from stages.nets.model import IN_DIM, GSVisLoc, gaussian_features, prepare_scene
+from stages.nets.pointops import build_pyramid, grid_subsample, radius_neighbors, voxel_for_count
+from stages.nets.weights import load_model, save_model
+
+
+def small(cfg: ModelConfig) -> ModelConfig:
+    """The preset's architecture with a small scene, so that a forward pass is quick."""
+    return cfg.with_(num_gaussians=3000, num_points=200)
+
+
+def make(cfg):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.manual_seed(0)
+        return GSVisLoc(cfg).eval()
+
+
+def test_grid_subsample_matches_brute_force(rng):
+    pts = rng.uniform(0, 1, (500, 3)).astype(np.float32)
+    lengths = np.array([300, 200])
+    out, out_len = grid_subsample(pts, lengths, 0.25)
+    ref = []
+    for a, b in ((0, 300), (300, 500)):
+        cells = {}
+        for p in pts[a:b].astype(np.float64):
+            cells.setdefault(tuple(np.floor(p / 0.25).astype(int)), []).append(p)
+        ref.append(sorted(tuple(np.mean(v, 0)) for v in cells.values()))
+    assert list(out_len) == [len(ref[0]), len(ref[1])]
+    got0 = sorted(map(tuple, out[: out_len[0]].astype(np.float64)))
+    np.testing.assert_allclose(got0, ref[0], atol=1e-6)
+    got1 = sorted(map(tuple, out[out_len[0]:].astype(np.float64)))
+    np.testing.assert_allclose(got1, ref[1], atol=1e-6)
+
+
+def test_radius_neighbors_match_brute_force(rng):
+    s = rng.uniform(0, 1, (300, 3)).astype(np.float32)
+    q = rng.uniform(0, 1, (50, 3)).astype(np.float32)
+    nb = radius_neighbors(q, np.array([30, 20]), s, np.array([200, 100]), 0.2, 12)
+    for m in range(50):
+        a, b = (0, 200) if m < 30 else (200, 300)
+        d = np.linalg.norm(s[a:b] - q[m], axis=1)
+        want = (np.argsort(d, kind="stable")[: 12] + a)[np.sort(d)[:12] <= 0.2]
+        got = nb[m][nb[m] < 300]
+        assert list(got) == list(want)
+        assert (nb[m][len(got):] == 300).all()  # shadow padding
+
+
+def test_voxel_for_count_hits_target(rng):
+    pts = rng.uniform(-3, 3, (20000, 3)).astype(np.float32)
+    v = voxel_for_count(pts, 500)
+    n = len(grid_subsample(pts, np.array([20000]), v)[0])
+    assert 400 <= n <= 520
+    v10 = voxel_for_count(pts * 10, 500)  # unit-free: scaling the scene scales the voxel
+    assert v10 == pytest.approx(10 * v, rel=0.02)
+
+
+def kpconv_reference(q, s, nb, x, W, kp, sigma):
+    out = np.zeros((len(q), W.shape[2]))
+    for m in range(len(q)):
+        acc, count = np.zeros(W.shape[2]), 0
+        for n in nb[m]:
+            if n >= len(s):
+                continue
+            count += 1
+            for k in range(len(kp)):
+                h = max(0.0, 1 - np.linalg.norm(s[n] - q[m] - kp[k]) / sigma)
+                acc += h * x[n] @ W[k]
+        out[m] = acc / max(count, 1)
+    return out
+
+
+def test_kpconv_matches_brute_force(rng):
+    s = rng.uniform(0, 1, (40, 3)).astype(np.float32)
+    q = s[:15]
+    radius = 0.4
+    nb = radius_neighbors(q, np.array([15]), s, np.array([40]), radius, 10)
+    x = rng.normal(size=(40, 6)).astype(np.float32)
+    conv = KPConv(6, 5, chunk=4)  # chunking must not change the result
+    torch.nn.init.normal_(conv.weight)
+    got = conv(torch.tensor(q), torch.tensor(s), torch.tensor(nb), torch.tensor(x), radius).detach().numpy()
+    W = conv.weight.detach().numpy()
+    kp = kernel_points(radius).numpy()
+    want = kpconv_reference(q, s, nb, x, W, kp, conv.sigma * radius)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    assert kp.shape == (15, 3) and np.allclose(kp[0], 0)
+
+
+def test_kpconv_is_scale_invariant(rng):
+    s = rng.uniform(0, 1, (60, 3)).astype(np.float32)
+    nb = radius_neighbors(s, np.array([60]), s, np.array([60]), 0.3, 16)
+    conv = KPConv(4, 3)
+    x = torch.randn(60, 4)
+    a = conv(torch.tensor(s), torch.tensor(s), torch.tensor(nb), x, 0.3)
+    b = conv(torch.tensor(s * 7), torch.tensor(s * 7), torch.tensor(nb), x, 2.1)
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_dual_softmax_and_mnn_hand_made():
+    sim = torch.log(torch.tensor([[[4.0, 1.0, 1.0], [1.0, 1.0, 1.0], [1.0, 1.0, 8.0]]]))
+    conf = dual_softmax(sim)
+    row = sim.exp() / sim.exp().sum(2, keepdim=True)
+    col = sim.exp() / sim.exp().sum(1, keepdim=True)
+    torch.testing.assert_close(conf, row * col)
+    b, i, j = mutual_nearest(conf, 0.3)
+    assert list(zip(i.tolist(), j.tolist())) == [(0, 0), (2, 2)]  # cell 1 has no clear partner
+    b, i, j = mutual_nearest(conf, 0.6)
+    assert list(zip(i.tolist(), j.tolist())) == [(2, 2)]  # conf[0,0] = 4/6 * 4/6 = 0.44
+    # masked scene points never match and leave the other probabilities normalised
+    conf_m = dual_softmax(sim, torch.tensor([[True, True, False]]))
+    assert conf_m[0, :, 2].abs().max() == 0
+    torch.testing.assert_close(conf_m[0, 0, 0], torch.tensor(4 / 5 * 4 / 6))  # row over 2 points, column over 3
+
+
+def test_fine_expectation_and_variance_on_synthetic_heatmap():
+    fm = FineMatching(8, 4, window=5, heads=1)
+    offs = window_coords(5)  # (25, 2): 1, 3, 5, 7, 9 px from the cell corner
+    assert offs[0].tolist() == [1, 1] and offs[-1].tolist() == [9, 9] and offs[1].tolist() == [3, 1]
+    # a heatmap with all mass on two window pixels, 50/50
+    heat = torch.zeros(1, 25)
+    heat[0, 7], heat[0, 8] = 0.5, 0.5  # (x, y) = (5, 3) and (7, 3)
+    mean = heat @ offs
+    var = (heat[:, :, None] * (offs[None] - mean[:, None]) ** 2).sum((1, 2))
+    assert mean.tolist() == [[6.0, 3.0]] and var.item() == pytest.approx(1.0)
+    # the module: identity attention input replaced by a window whose features favour one pixel
+    fine = torch.zeros(1, 4, 8, 8)
+    fine[0, 0, 2 * 1 + 2, 4 * 0 + 3] = 50.0  # fine pixel (x=3, y=4) of coarse cell (0, 1)
+    with torch.no_grad():
+        for p in fm.attn.parameters():
+            p.zero_()
+        fm.attn.norm2.weight.zero_()
+        fm.proj3d.weight.zero_()
+        fm.proj3d.bias.copy_(torch.tensor([1.0, 0, 0, 0]))
+        mean, var = fm(fine, torch.zeros(1, 8), torch.tensor([0]), torch.tensor([2]), coarse_w=2)
+    # cell index 2 with coarse width 2 -> (cx, cy) = (0, 1): corner (0, 8); fine pixel (3, 4) centre (7, 9)
+    assert mean[0].tolist() == pytest.approx([7.0, 9.0], abs=1e-3)
+    assert var.item() < 1e-2
+
+
+def test_attention_backends_agree_in_shape_and_linear_is_exact_formula():
+    q, k, v = torch.randn(2, 7, 2, 4), torch.randn(2, 5, 2, 4), torch.randn(2, 5, 2, 4)
+    lin = linear_attention(q, k, v)
+    fq, fk = torch.nn.functional.elu(q) + 1, torch.nn.functional.elu(k) + 1
+    w = torch.einsum("blhd,bshd->bhls", fq, fk)
+    ref = torch.einsum("bhls,bshd->blhd", w / w.sum(-1, keepdim=True), v)
+    torch.testing.assert_close(lin, ref, rtol=1e-4, atol=1e-5)
+    full = full_attention(q, k, v)
+    w = torch.softmax(torch.einsum("blhd,bshd->bhls", q, k) / 2.0, -1)
+    torch.testing.assert_close(full, torch.einsum("bhls,bshd->blhd", w, v), rtol=1e-4, atol=1e-5)
+    pe = sine_encoding_2d(16, 3, 5)
+    assert pe.shape == (16, 3, 5) and torch.allclose(pe[1], torch.cos(torch.arange(5.0))[None].expand(3, 5))
+    al = Aligner(16, 2, 2, "linear")
+    a, b = al(torch.randn(1, 15, 16), torch.randn(1, 9, 16))
+    assert a.shape == (1, 15, 16) and b.shape == (1, 9, 16)
+
+
+@pytest.mark.parametrize("name", ["cpu", "paper"])
+def test_block_shapes_for_presets(name):
+    cfg = small(preset(name))
+    net = make(cfg)
+    g = random_gaussians(5000, 2, seed=1)
+    sc = prepare_scene(g, cfg)
+    assert sc.features_NF.shape == (cfg.num_gaussians, IN_DIM)
+    assert len(sc.pyramid.points) == 3 and len(sc.pyramid.points[0]) == cfg.num_gaussians
+    img = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        coarse, fine = net.image_encoder(img)
+        assert coarse.shape == (2, cfg.coarse_dim, 8, 12) and fine.shape == (2, cfg.fine_dim, 32, 48)
+        Q, F = net.encode_scene(sc)
+        S = len(sc.pyramid.points[-1])
+        assert Q.shape == (S, 3) and F.shape == (S, cfg.coarse_dim)
+        assert 0.5 * cfg.num_points <= S <= 1.5 * cfg.num_points
+        out = net(img, Q, F, torch.tensor(sc.centre_3), sc.extent, threshold=0.0)
+    assert out["conf"].shape == (2, 96, S)
+    M = len(out["b"])
+    assert out["xy"].shape == (M, 2) and out["var"].shape == (M,) and out["points3d"].shape == (M, 3)
+    assert torch.allclose(out["conf"].sum(), out["conf"].sum())  # finite
+    assert ((out["xy"] >= 0) & (out["xy"] <= torch.tensor([96.0 + 2, 64.0 + 2]))).all()
+
+
+def test_gaussian_features_normalised():
+    g = random_gaussians(2000, 3, seed=2)
+    f = gaussian_features(g, voxel0=0.02)
+    assert f.shape == (2000, IN_DIM) and np.all(f[:, 0] == 1)
+    assert np.abs(f).max() < 20 and (f[:, 50] >= 0).all()  # w >= 0 for the quaternion
+    # scaling the scene (and its voxel) leaves the features unchanged: unit-free
+    g.scales_N3 *= 10
+    np.testing.assert_allclose(gaussian_features(g, voxel0=0.2), f, atol=1e-5)
+
+
+def test_weights_round_trip_and_mismatch(tmp_path):
+    cfg = small(preset("cpu"))
+    net = make(cfg)
+    path = save_model(net, tmp_path / "m.safetensors")
+    back, model_id = load_model(path)
+    assert back.cfg == cfg and len(model_id) == 64
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, back.state_dict()[k]), k
+    import json
+
+    meta = json.loads((tmp_path / "m.json").read_text())
+    meta["model"]["coarse_dim"] = 128  # a config that does not fit the weights
+    (tmp_path / "m.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="weights do not fit the config"):
+        load_model(path)
+    meta["model"]["coarse_dimm"] = 128
+    (tmp_path / "m.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="unknown model config keys: coarse_dimm"):
+        load_model(path)
+    (tmp_path / "m.safetensors").write_bytes(b"\x00" * 20)
+    with pytest.raises(InputError):
+        load_model(path)
+
+
+def test_presets_are_frozen_and_checked():
+    with pytest.raises(Exception):
+        PRESETS["cpu"].coarse_dim = 3
+    with pytest.raises(ValueError, match="attn_backend"):
+        ModelConfig(attn_backend="fast")
+    with pytest.raises(ValueError, match="multiple of 8"):
+        ModelConfig(image_width=484)
