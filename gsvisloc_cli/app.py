@@ -80,6 +80,7 @@ def _main(version: bool = typer.Option(False, "--version", callback=_version, is
 
 # The commands live one module per stage (cmd_*.py) and register themselves on ``app``.
 from . import cmd_match  # noqa: E402,F401
+from . import cmd_pose  # noqa: E402,F401
 from . import cmd_prep_gs  # noqa: E402,F401
 
 

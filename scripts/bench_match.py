@@ -1,0 +1,68 @@
+"""Benchmark case ``match`` (registered by scripts/bench.py): per-query match time for both presets at
+480x480 against an encoded 100K-Gaussian scene, FLOPs of one forward pass against this CPU's measured fp32
+matmul rate (the floor), and the scene encoding time."""
+from __future__ import annotations
+
+import time
+import warnings
+
+
+def matmul_gflops(n: int = 2048, repeat: int = 5) -> float:
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    best = min(_timed(lambda: torch.mm(a, b)) for _ in range(repeat))
+    return 2 * n**3 / best / 1e9
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def bench_match(args) -> str:
+    import numpy as np
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from stages.gaussians.random import random_gaussians
+    from stages.nets.config import preset
+    from stages.nets.model import GSVisLoc, prepare_scene
+
+    rate = matmul_gflops()
+    g = random_gaussians(100_000, sh_degree=3, seed=0)
+    rows = [f"Measured fp32 matmul rate (2048x2048 `torch.mm`, {torch.get_num_threads()} threads): "
+            f"{rate:.1f} GFLOP/s.", "",
+            "| preset | scene prep (numpy) | scene encoding | N_g | match per query, 480x480 | FLOPs per query | "
+            "floor at the matmul rate | target |", "|---|---|---|---|---|---|---|---|"]
+    for name in args.presets.split(","):
+        cfg = preset(name)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.manual_seed(0)
+            net = GSVisLoc(cfg).eval()
+        t = time.perf_counter()
+        scene = prepare_scene(g, cfg)
+        t_prep = time.perf_counter() - t
+        with torch.no_grad():
+            t_enc = _timed(lambda: net.encode_scene(scene))
+            Q, F = net.encode_scene(scene)
+            centre = torch.tensor(scene.centre_3)
+            img = torch.rand(1, 3, 480, 480)
+            net(img, Q, F, centre, scene.extent)  # warm-up
+            reps = args.repeat if name == "cpu" else 1
+            t_match = min(_timed(lambda: net(img, Q, F, centre, scene.extent)) for _ in range(reps))
+            with FlopCounterMode(display=False) as fc:
+                net(img, Q, F, centre, scene.extent)
+            flops = fc.get_total_flops()
+        target = "<= 1.0 s: " + ("yes" if t_match <= 1.0 else "NO") if name == "cpu" else ""
+        rows.append(f"| {name} | {t_prep:.2f} s | {t_enc:.2f} s ({len(scene.features_NF):,} Gaussians) | "
+                    f"{len(Q):,} | {t_match:.2f} s | {flops / 1e9:.1f} G | {flops / 1e9 / rate:.2f} s | {target} |")
+    head = "### match: the GSVisLoc network on the CPU (random weights; speed does not depend on them)"
+    notes = ("Match time is one forward pass (image encoder, alignment, coarse and fine matching) for a "
+             "480x480 query against the already encoded scene; the scene encoding is done once per scene "
+             "and cached by `encode-scene`. FLOPs are counted by `torch.utils.flop_counter` (matmuls, "
+             "convolutions, attention).")
+    return "\n".join([head, "", *rows, "", notes])

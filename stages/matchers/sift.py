@@ -1,0 +1,48 @@
+"""OpenCV SIFT with Lowe's ratio test applied both ways and mutual nearest neighbours."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class SiftMatcher:
+    max_keypoints: int = 4000
+    ratio: float = 0.8
+
+    def __post_init__(self):
+        import cv2
+
+        self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints)
+
+    def detect(self, rgb_HW3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        gray = cv2.cvtColor(np.ascontiguousarray(rgb_HW3), cv2.COLOR_RGB2GRAY)
+        kps, desc = self._sift.detectAndCompute(gray, None)
+        if desc is None or len(kps) == 0:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+        # OpenCV puts pixel centres at integers; ours are at +0.5
+        return np.array([k.pt for k in kps], np.float32) + 0.5, desc.astype(np.float32)
+
+    def __call__(self, rgb0: np.ndarray, rgb1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k0, d0 = self.detect(rgb0)
+        k1, d1 = self.detect(rgb1)
+        if len(k0) < 2 or len(k1) < 2:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
+        i01, ok01 = _ratio_nn(d0, d1, self.ratio)
+        i10, ok10 = _ratio_nn(d1, d0, self.ratio)
+        idx0 = np.flatnonzero(ok01 & (i10[i01] == np.arange(len(d0))) & ok10[i01])
+        return k0[idx0], k1[i01[idx0]]
+
+
+def _ratio_nn(a: np.ndarray, b: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest neighbour in b of each row of a, and whether it passes the ratio test."""
+    d2 = (a * a).sum(1)[:, None] - 2 * a @ b.T + (b * b).sum(1)[None]  # (Na, Nb) squared distances
+    part = np.argpartition(d2, 1, axis=1)[:, :2]
+    d_two = np.take_along_axis(d2, part, 1)
+    order = np.argsort(d_two, 1)
+    best = np.take_along_axis(part, order, 1)
+    d_sorted = np.sqrt(np.maximum(np.take_along_axis(d_two, order, 1), 0))
+    return best[:, 0], d_sorted[:, 0] < ratio * d_sorted[:, 1]

@@ -1,0 +1,157 @@
+"""Stage ``pnp``: matches.h5 -> poses.h5 (+ hloc poses.txt), LO-RANSAC PnP with non-linear refinement.
+
+pycolmap's ``estimate_and_refine_absolute_pose`` with every RANSAC option set here (pycolmap's own 12 px
+default is not ours): the threshold is in pixels of the original image and the query camera's full model,
+distortion included, is used. A query with fewer than ``min_matches`` matches, a RANSAC failure or fewer than
+``min_inliers`` inliers is stored with ``success = false`` and the reason; no pose is made up.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class PnPConfig:
+    max_error: float = 8.0         # RANSAC inlier threshold, original-image pixels
+    min_inlier_ratio: float = 0.01
+    confidence: float = 0.99999
+    min_num_trials: int = 100
+    max_num_trials: int = 10_000
+    min_matches: int = 4
+    min_inliers: int = 6
+    refine: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.max_error <= 0:
+            raise InputError(f"--max-error {self.max_error} must be positive")
+        if self.min_matches < 4:
+            raise InputError("PnP needs at least 4 matches (min_matches >= 4)")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class PoseResult:
+    success: bool
+    reason: str
+    num_matches: int
+    num_inliers: int = 0
+    cam_from_world: np.ndarray | None = None  # (3, 4) float64
+    inlier_mask: np.ndarray | None = None     # (M,) bool
+
+
+def solve(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConfig) -> PoseResult:
+    """One query: LO-RANSAC + refinement, or a failure with its reason."""
+    import pycolmap
+
+    m = len(points2D_M2)
+    if m < cfg.min_matches:
+        return PoseResult(False, f"only {m} matches (need {cfg.min_matches})", m, 0, None, np.zeros(m, bool))
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = cfg.max_error
+    est.ransac.min_inlier_ratio = cfg.min_inlier_ratio
+    est.ransac.confidence = cfg.confidence
+    est.ransac.min_num_trials = cfg.min_num_trials
+    est.ransac.max_num_trials = cfg.max_num_trials
+    est.ransac.random_seed = cfg.seed
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    if not cfg.refine:
+        ref.max_num_iterations = 0
+    ret = pycolmap.estimate_and_refine_absolute_pose(np.asarray(points2D_M2, np.float64),
+                                                     np.asarray(points3D_M3, np.float64), camera, est, ref)
+    if ret is None:
+        return PoseResult(False, "RANSAC found no pose", m, 0, None, np.zeros(m, bool))
+    mask = np.asarray(ret["inlier_mask"], bool)
+    n_in = int(mask.sum())
+    if n_in < cfg.min_inliers:
+        return PoseResult(False, f"only {n_in} inliers (need {cfg.min_inliers})", m, n_in, None, mask)
+    M = np.asarray(ret["cam_from_world"].matrix(), np.float64)
+    if not np.all(np.isfinite(M)):
+        return PoseResult(False, "non-finite pose", m, n_in, None, mask)
+    return PoseResult(True, "", m, n_in, M, mask)
+
+
+def result_datasets(r: PoseResult) -> tuple[dict, dict]:
+    """(datasets, attrs) of one query group in poses.h5."""
+    ds = {"success": np.bool_(r.success), "num_matches": np.int64(r.num_matches),
+          "num_inliers": np.int64(r.num_inliers),
+          "inlier_mask": r.inlier_mask if r.inlier_mask is not None else np.zeros(r.num_matches, bool)}
+    if r.success:
+        ds["cam_from_world"] = r.cam_from_world
+    return ds, {"reason": r.reason}
+
+
+def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: str | Path | None = None,
+        overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> Path:
+    """Solve every query of ``matches``; write poses.h5 and the hloc text file (default: beside, .txt)."""
+    from .artifacts import BatchWriter, file_input, open_h5, query_names
+    from .geometry import parse_camera
+
+    output = Path(output)
+    with open_h5(matches, "matches") as f:
+        scene_id, model_id = str(f.attrs["scene_id"]), f.attrs.get("model_id")
+        names = query_names(f)
+        inputs = {"matches": file_input(matches)}
+        with BatchWriter(output, "poses", config=config.to_json(), inputs=inputs, scene_id=scene_id,
+                         model_id=None if model_id is None else str(model_id), overwrite=overwrite) as writer:
+            todo = [n for n in names if n not in writer.done]
+            for done, name in enumerate(todo, 1):
+                g = f[name]
+                try:
+                    cam = parse_camera(str(g.attrs["camera"]))
+                except (KeyError, InputError) as e:
+                    raise InputError(f"query {name}: no valid camera attribute ({e})", matches) from None
+                r = solve(g["keypoints"][...], g["points3D"][...], cam, config)
+                ds, attrs = result_datasets(r)
+                writer.add(name, ds, {**attrs, "camera": str(g.attrs["camera"])})
+                if progress:
+                    progress(done, len(todo))
+    write_poses_txt(output, Path(poses_txt) if poses_txt else output.with_suffix(".txt"))
+    return output
+
+
+def read_results(path: str | Path) -> dict[str, dict]:
+    """{name: {success, reason, num_matches, num_inliers, cam_from_world or None}} of a poses.h5."""
+    from .artifacts import open_h5, query_names
+
+    out = {}
+    with open_h5(path, "poses") as f:
+        for name in query_names(f):
+            g = f[name]
+            out[name] = {"success": bool(g["success"][()]), "reason": str(g.attrs.get("reason", "")),
+                         "camera": str(g.attrs.get("camera", "")),
+                         "num_matches": int(g["num_matches"][()]), "num_inliers": int(g["num_inliers"][()]),
+                         "cam_from_world": g["cam_from_world"][...] if "cam_from_world" in g else None}
+    return out
+
+
+def write_poses_txt(poses_h5: Path, txt: Path) -> Path:
+    """hloc ``name qw qx qy qz tx ty tz`` for localized queries; failures as ``# name: reason`` comments."""
+    from .artifacts import atomic_path
+    from .geometry import format_pose, rigid_from_matrix
+
+    lines = []
+    for name, r in read_results(poses_h5).items():
+        if r["success"]:
+            lines.append(f"{name} {format_pose(rigid_from_matrix(r['cam_from_world']))}\n")
+        else:
+            lines.append(f"# {name}: not localized ({r['reason']})\n")
+    with atomic_path(txt) as tmp:
+        tmp.write_text("".join(lines))
+    return txt
+
+
+def summary(path: str | Path) -> dict:
+    res = read_results(path)
+    ok = [r for r in res.values() if r["success"]]
+    return {"output": str(path), "num_queries": len(res), "num_localized": len(ok),
+            "median_inliers": float(np.median([r["num_inliers"] for r in ok])) if ok else 0.0,
+            "failures": {n: r["reason"] for n, r in res.items() if not r["success"]}}

@@ -1,0 +1,147 @@
+"""Stage ``refine`` (GS-CPR, paper 3.4): render the 3DGS at the current pose, match the query to the render,
+lift the render's keypoints with the rendered depth, and solve PnP + RANSAC again; ``iterations`` times.
+
+An iteration whose PnP has fewer than ``min_inliers`` inliers keeps the previous pose. Each iteration is
+recorded per query: ``iter_cam_from_world (I, 3, 4)``, ``iter_num_matches``, ``iter_num_inliers``,
+``iter_accepted``. Input poses come from poses.h5 (cameras included) or any hloc poses.txt with a query list,
+so the poses of other localizers can be refined too.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .errors import InputError
+from .pnp import PnPConfig, PoseResult, solve
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    iterations: int = 3
+    matcher: str = "sift"
+    max_error: float = 4.0        # PnP threshold in original-image pixels
+    min_inliers: int = 20
+    min_alpha: float = 0.5        # render pixels less opaque than this have no reliable depth
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.iterations < 1:
+            raise InputError(f"--iterations {self.iterations} must be at least 1")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    def pnp(self) -> PnPConfig:
+        return PnPConfig(max_error=self.max_error, min_inliers=self.min_inliers, seed=self.seed)
+
+
+def lift(kp_M2: np.ndarray, depth_HW: np.ndarray, alpha_HW: np.ndarray, K: np.ndarray, cam_from_world_34: np.ndarray,
+         min_alpha: float) -> tuple[np.ndarray, np.ndarray]:
+    """Render keypoints (pixel centres at +0.5) -> world points via the rendered depth: (X (M', 3), kept mask (M,))."""
+    h, w = depth_HW.shape
+    ij = np.floor(kp_M2).astype(np.int64)
+    inside = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+    ij = np.clip(ij, 0, [w - 1, h - 1])
+    z = depth_HW[ij[:, 1], ij[:, 0]]
+    ok = inside & (alpha_HW[ij[:, 1], ij[:, 0]] >= min_alpha) & (z > 0)
+    uv1 = np.c_[kp_M2[ok], np.ones(ok.sum())]
+    X_cam = (np.linalg.inv(K) @ uv1.T).T * z[ok, None]  # (M', 3)
+    R, t = cam_from_world_34[:, :3], cam_from_world_34[:, 3]
+    return (X_cam - t) @ R, ok  # world = R^T (X_cam - t)
+
+
+def refine_query(g, rgb_HW3: np.ndarray, camera, pose_34: np.ndarray, cfg: RefineConfig, matcher) -> dict:
+    """Refine one query's pose; returns the final PoseResult fields and the per-iteration record."""
+    from .raster import camera_intrinsics, render
+
+    K, _, _, _ = camera_intrinsics(camera)
+    pose = np.asarray(pose_34, np.float64)[:3]
+    record = {"iter_cam_from_world": [], "iter_num_matches": [], "iter_num_inliers": [], "iter_accepted": []}
+    last = PoseResult(True, "", 0, 0, pose, np.zeros(0, bool))
+    for _ in range(cfg.iterations):
+        view = render(g, camera, pose, background=cfg.background)
+        rendered = (np.clip(view.rgb_HW3, 0, 1) * 255 + 0.5).astype(np.uint8)
+        kq, kr = matcher(rgb_HW3, rendered)
+        X, ok = lift(kr, view.depth_HW, view.alpha_HW, K, pose, cfg.min_alpha)
+        r = solve(kq[ok], X, camera, cfg.pnp())
+        accepted = r.success
+        if accepted:
+            pose, last = r.cam_from_world, r
+        record["iter_cam_from_world"].append(pose.copy())
+        record["iter_num_matches"].append(int(ok.sum()))
+        record["iter_num_inliers"].append(r.num_inliers)
+        record["iter_accepted"].append(accepted)
+    return {"pose": pose, "last": last, "record": record}
+
+
+def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str | Path, output: str | Path,
+        queries: str | Path | None = None, poses_txt: str | Path | None = None, overwrite: bool = False,
+        progress: Callable[[int, int], None] | None = None) -> Path:
+    """Refine every query of ``poses`` (poses.h5, or hloc text with ``queries``) against the full 3DGS."""
+    import h5py
+
+    from .artifacts import BatchWriter, file_input, sha256_file
+    from .gaussians import load_gaussians, resolve_scene_path
+    from .geometry import camera_to_text, parse_camera, read_poses, read_queries
+    from .images import read_rgb
+    from .matchers import get_matcher
+    from .pnp import read_results, write_poses_txt
+
+    poses, images, output = Path(poses), Path(images), Path(output)
+    src = resolve_scene_path(scene)
+    scene_id = sha256_file(src)
+    if poses.is_file() and h5py.is_hdf5(poses):
+        init = read_results(poses)
+        with h5py.File(poses) as f:
+            if str(f.attrs.get("scene_id", scene_id)) != scene_id and queries is None:
+                raise InputError(f"poses were made for scene {str(f.attrs['scene_id'])[:12]}…, not {src}", poses)
+        cams = {n: r["camera"] for n, r in init.items()}
+        if queries is not None:
+            cams.update({n: camera_to_text(c) for n, c in read_queries(queries).items()})
+        missing = [n for n, c in cams.items() if not c]
+        if missing:
+            raise InputError(f"no camera for query {missing[0]!r}: pass --queries", poses)
+        start = {n: (r["cam_from_world"] if r["success"] else None, r["reason"]) for n, r in init.items()}
+    else:
+        if queries is None:
+            raise InputError("an hloc poses file needs --queries (the cameras)", poses)
+        qcams = read_queries(queries)
+        est = read_poses(poses)
+        cams = {n: camera_to_text(c) for n, c in qcams.items()}
+        start = {n: (np.asarray(est[n].matrix()) if n in est else None, "" if n in est else "no input pose")
+                 for n in qcams}
+    g = load_gaussians(src)
+    matcher = get_matcher(config.matcher)
+    inputs = {"poses": file_input(poses), "scene_ply": file_input(src, scene_id)}
+    with BatchWriter(output, "poses", config=config.to_json(), inputs=inputs, scene_id=scene_id,
+                     overwrite=overwrite, flush_every=4) as writer:
+        todo = [n for n in sorted(start) if n not in writer.done]
+        for done, name in enumerate(todo, 1):
+            pose0, reason = start[name]
+            attrs = {"camera": cams[name]}
+            if pose0 is None:
+                writer.add(name, {"success": np.bool_(False), "num_matches": np.int64(0),
+                                  "num_inliers": np.int64(0), "inlier_mask": np.zeros(0, bool)},
+                           {**attrs, "reason": f"no initial pose ({reason})" if reason else "no initial pose"})
+            else:
+                cam = parse_camera(cams[name])
+                out = refine_query(g, read_rgb(images / name), cam, pose0, config, matcher)
+                last, rec = out["last"], out["record"]
+                ds = {"success": np.bool_(True), "cam_from_world": out["pose"],
+                      "initial_cam_from_world": np.asarray(pose0, np.float64)[:3],
+                      "num_matches": np.int64(last.num_matches), "num_inliers": np.int64(last.num_inliers),
+                      "inlier_mask": last.inlier_mask,
+                      "iter_cam_from_world": np.stack(rec["iter_cam_from_world"]),
+                      "iter_num_matches": np.asarray(rec["iter_num_matches"], np.int64),
+                      "iter_num_inliers": np.asarray(rec["iter_num_inliers"], np.int64),
+                      "iter_accepted": np.asarray(rec["iter_accepted"], bool)}
+                reason = "" if any(rec["iter_accepted"]) else "no iteration improved: the input pose is kept"
+                writer.add(name, ds, {**attrs, "reason": reason})
+            if progress:
+                progress(done, len(todo))
+    write_poses_txt(output, Path(poses_txt) if poses_txt else output.with_suffix(".txt"))
+    return output

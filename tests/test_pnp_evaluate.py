@@ -1,0 +1,150 @@
+import json
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from conftest import SHARED_DATA, need
+from stages import evaluate, pnp
+from stages.artifacts import BatchWriter
+from stages.geometry import camera_to_text, parse_camera, read_poses, rigid_from_wxyz_t, rotmat_from_wxyz
+
+CAM = "PINHOLE 640 480 525 525 320 240"
+
+
+def project(cam, rigid, X):
+    Xc = (rigid.matrix()[:, :3] @ X.T).T + rigid.matrix()[:, 3]
+    return cam.img_from_cam(Xc), Xc[:, 2]
+
+
+def scene_points(rng, n, size=4.0):
+    return rng.uniform(-size / 2, size / 2, (n, 3)) + [0, 0, 5]
+
+
+def write_matches(path, queries: dict):
+    with BatchWriter(path, "matches", config={}, inputs={}, scene_id="s", model_id="m") as w:
+        for name, (kp, X, cam) in queries.items():
+            w.add(name, {"keypoints": kp.astype(np.float32), "points3D": X.astype(np.float32),
+                         "scores": np.ones(len(kp), np.float32)}, {"camera": camera_to_text(cam)})
+    return path
+
+
+@pytest.mark.parametrize("camera", [CAM, "OPENCV 640 480 500 510 322 238 -0.2 0.05 0.001 -0.001"])
+def test_pnp_recovers_pose_with_outliers_and_noise(tmp_path, rng, camera):
+    cam = parse_camera(camera)
+    gt = rigid_from_wxyz_t([0.95, 0.1, -0.2, 0.05], [0.3, -0.2, 0.5])
+    # a room-sized scene seen from inside: points at 1-4 m in front of the camera, over the whole image
+    uv0 = rng.uniform([0, 0], [640, 480], (600, 2))
+    Xc = np.c_[cam.cam_from_img(uv0), np.ones(600)] * rng.uniform(1, 4, (600, 1))
+    M = gt.matrix()
+    X = (Xc - M[:, 3]) @ M[:, :3]  # world = R^T (X_cam - t)
+    uv, z = project(cam, gt, X)
+    assert np.allclose(uv, uv0, atol=1e-6) and (z > 0).all()
+    size = float(np.linalg.norm(X.max(0) - X.min(0)))
+    uv = uv + rng.normal(0, 1.0, uv.shape)
+    n_out = int(0.3 * len(X))
+    uv[:n_out] = rng.uniform([0, 0], [640, 480], (n_out, 2))  # 30% outliers
+    m = write_matches(tmp_path / "m.h5", {"q.png": (uv, X, cam), "few.png": (uv[:3], X[:3], cam)})
+    out = pnp.run(pnp.PnPConfig(), m, tmp_path / "p.h5")
+    res = pnp.read_results(out)
+    r = res["q.png"]
+    assert r["success"] and r["num_matches"] == len(X)
+    assert abs(r["num_inliers"] - (len(X) - n_out)) <= 0.05 * len(X)
+    est = pycolmap.Rigid3d(pycolmap.Rotation3d(r["cam_from_world"][:, :3]), r["cam_from_world"][:, 3])
+    from stages.geometry import camera_center
+
+    assert np.linalg.norm(camera_center(est) - camera_center(gt)) < 1e-3 * size
+    assert not res["few.png"]["success"] and "only 3 matches" in res["few.png"]["reason"]
+    assert res["few.png"]["cam_from_world"] is None
+    txt = (tmp_path / "p.txt").read_text().splitlines()
+    assert "# few.png: not localized (only 3 matches (need 4))" in txt
+    back = read_poses(tmp_path / "p.txt")
+    assert list(back) == ["q.png"] and np.allclose(back["q.png"].matrix(), r["cam_from_world"], atol=1e-9)
+
+
+def test_pnp_garbage_fails_without_a_pose(tmp_path, rng):
+    cam = parse_camera(CAM)
+    uv = rng.uniform([0, 0], [640, 480], (40, 2))
+    X = scene_points(rng, 40)
+    m = write_matches(tmp_path / "m.h5", {"g.png": (uv, X, cam)})
+    r = pnp.read_results(pnp.run(pnp.PnPConfig(min_inliers=15, max_error=2.0), m, tmp_path / "p.h5"))["g.png"]
+    assert not r["success"] and r["cam_from_world"] is None and r["reason"]
+
+
+def _rot_about_axis(deg, axis):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return rotmat_from_wxyz([np.cos(np.radians(deg) / 2), *(np.sin(np.radians(deg) / 2) * axis)])
+
+
+def test_evaluate_against_hand_computation(tmp_path):
+    gt, est = {}, {}
+    offsets = {"a": (0.5, 0.5), "b": (3.0, 1.5), "c": (7.0, 4.0), "d": (30.0, 1.0)}  # (cm, deg)
+    for i, (name, (t_cm, r_deg)) in enumerate(offsets.items()):
+        R = _rot_about_axis(20 * i, [0, 1, 0])
+        c = np.array([i, 0.0, 1.0])
+        gt[name] = np.c_[R, -R @ c]
+        R2 = _rot_about_axis(r_deg, [1, 2, 3]) @ R
+        c2 = c + np.array([0, 0, t_cm / 100])
+        est[name] = np.c_[R2, -R2 @ c2]
+    gt["e"] = gt["a"]
+    est["e"] = None  # failed
+    m = evaluate.evaluate(est, gt, sorted(gt), evaluate.EvalConfig())
+    pq = m["per_query"]
+    for name, (t_cm, r_deg) in offsets.items():
+        assert pq[name]["t_cm"] == pytest.approx(t_cm, abs=1e-6) and pq[name]["r_deg"] == pytest.approx(r_deg, abs=1e-6)
+    assert pq["e"]["t_cm"] == np.inf
+    assert m["median_t_cm"] == pytest.approx(7.0) and m["median_r_deg"] == pytest.approx(1.5)
+    r = m["recall"]
+    assert r["1cm_1deg"] == pytest.approx(1 / 5) and r["5cm_5deg"] == pytest.approx(2 / 5)
+    assert r["10cm_5deg"] == pytest.approx(3 / 5) and r["50cm_5deg"] == pytest.approx(4 / 5)
+    assert r["25cm_2deg"] == pytest.approx(2 / 5)  # d: 30 cm is not < 25
+    # strict thresholds: exactly 5 cm is not within 5 cm
+    est["a"] = np.c_[gt["a"][:, :3], gt["a"][:, 3] - gt["a"][:, :3] @ np.array([0, 0, 0.05])]
+    assert evaluate.evaluate(est, gt, ["a"], evaluate.EvalConfig())["recall"]["5cm_5deg"] == 0.0
+    # units: a scene in centimetres (100 units per metre)
+    m2 = evaluate.evaluate({"b": est["b"]}, {"b": gt["b"]}, ["b"], evaluate.EvalConfig(units_per_metre=100))
+    assert m2["per_query"]["b"]["t_cm"] == pytest.approx(0.03)
+
+
+def test_evaluate_run_files_and_plot(tmp_path):
+    from stages.geometry import write_poses
+
+    gt = {f"q{i}.png": rigid_from_wxyz_t([1, 0.01 * i, 0, 0], [0, 0, i]) for i in range(6)}
+    est = {k: rigid_from_wxyz_t(v.rotation.quat[[3, 0, 1, 2]], np.asarray(v.translation) + [0.01, 0, 0])
+           for k, v in list(gt.items())[:5]}
+    write_poses(tmp_path / "gt.txt", gt)
+    write_poses(tmp_path / "est.txt", est)
+    m = evaluate.run(evaluate.EvalConfig(), tmp_path / "est.txt", tmp_path / "gt.txt", tmp_path / "m.json",
+                     queries=tmp_path / "gt.txt", plot=tmp_path / "cdf.png")
+    assert m["num_queries"] == 6 and m["num_localized"] == 5
+    assert m["median_t_cm"] == pytest.approx(1.0, abs=1e-6)
+    saved = json.loads((tmp_path / "m.json").read_text())
+    assert saved["per_query"]["q5.png"]["t_cm"] == "inf"
+    img = cv2.imread(str(tmp_path / "cdf.png"))
+    assert img.shape == (410, 1040, 3) and (img < 128).any()
+
+
+def test_gt_from_colmap_model(tmp_path):
+    rec = pycolmap.Reconstruction()
+    cam = parse_camera(CAM)
+    cam.camera_id = 1
+    rec.add_camera_with_trivial_rig(cam)
+    pose = rigid_from_wxyz_t([0.9, 0.1, 0.2, 0.3], [1, 2, 3])
+    rec.add_image_with_trivial_frame(pycolmap.Image(name="seq/a.png", camera_id=1, image_id=1), pose)
+    rec.write(str(tmp_path))
+    gt = evaluate.load_gt(tmp_path)
+    assert np.allclose(gt["seq/a.png"], pose.matrix())
+
+
+@pytest.mark.realdata
+def test_gt_from_transforms_json():
+    path = need(SHARED_DATA / "posed-images" / "ingp-fox" / "transforms.json")
+    gt = evaluate.load_gt(path)
+    frames = json.loads(path.read_text())["frames"]
+    assert len(gt) == len(frames) == 8
+    for fr in frames:
+        c2w = np.array(fr["transform_matrix"])
+        M = gt[fr["file_path"]]
+        assert np.allclose(-M[:, :3].T @ M[:, 3], c2w[:3, 3])  # same camera centre
+        assert np.allclose(M[:, :3].T[:, 2], -c2w[:3, 2])  # OpenCV +z is OpenGL -z
