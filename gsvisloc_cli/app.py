@@ -82,6 +82,7 @@ def _main(version: bool = typer.Option(False, "--version", callback=_version, is
 from . import cmd_match  # noqa: E402,F401
 from . import cmd_pose  # noqa: E402,F401
 from . import cmd_prep_gs  # noqa: E402,F401
+from . import cmd_train  # noqa: E402,F401
 
 
 def main() -> None:

@@ -39,10 +39,19 @@ class CoarseMatching(nn.Module):
         self.proj_pts = nn.Linear(dim, dim)
         self.temperature, self.threshold = temperature, threshold
 
-    def confidence(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor, mask_BS=None) -> torch.Tensor:
+    def similarity(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor) -> torch.Tensor:
+        """Cosine similarity / temperature, (B, L, S)."""
         a = F.normalize(self.proj_img(img_BLC), dim=-1)
         b = F.normalize(self.proj_pts(pts_BSC), dim=-1)
-        return dual_softmax(torch.einsum("blc,bsc->bls", a, b) / self.temperature, mask_BS)  # (B, L, S)
+        return torch.einsum("blc,bsc->bls", a, b) / self.temperature
+
+    def confidence(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor, mask_BS=None) -> torch.Tensor:
+        return dual_softmax(self.similarity(img_BLC, pts_BSC), mask_BS)  # (B, L, S)
+
+    def log_confidence(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor) -> torch.Tensor:
+        """log S, computed stably from the logits (for the training loss: S itself underflows at first)."""
+        sim = self.similarity(img_BLC, pts_BSC)
+        return F.log_softmax(sim, 1) + F.log_softmax(sim, 2)
 
     def forward(self, img_BLC, pts_BSC, mask_BS=None, threshold: float | None = None):
         conf = self.confidence(img_BLC, pts_BSC, mask_BS)

@@ -88,16 +88,31 @@ class GSVisLoc(nn.Module):
         f = self.scene_encoder(t["feats"], t["points"], t["neighbors"], t["pools"], t["lengths"], t["radii"])
         return t["points"][-1], self.scene_proj(f)
 
-    def forward(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
-                centre_3: torch.Tensor, extent: float, threshold: float | None = None) -> dict:
-        """Match B images against one encoded scene. Coordinates are network-image pixels (edges at integers)."""
-        B, _, H, W = image_B3HW.shape
+    def align(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
+              centre_3: torch.Tensor, extent: float):
+        """-> aligned image tokens (B, L, C), scene tokens (B, S, C), fine map (B, C_f, H/2, W/2), coarse width."""
+        B = image_B3HW.shape[0]
         coarse, fine = self.image_encoder(image_B3HW)  # (B, C, H/8, W/8), (B, C_f, H/2, W/2)
         hc, wc = coarse.shape[-2:]
         img = (coarse + sine_encoding_2d(coarse.shape[1], hc, wc, coarse.device)[None]).flatten(2).transpose(1, 2)
         pts = (feats_SC + self.point_pe(points_S3, centre_3, extent))[None].expand(B, -1, -1)  # (B, S, C)
         img, pts = self.aligner(img, pts)  # (B, L, C), (B, S, C)
+        return img, pts, fine, wc
+
+    def forward(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
+                centre_3: torch.Tensor, extent: float, threshold: float | None = None) -> dict:
+        """Match B images against one encoded scene. Coordinates are network-image pixels (edges at integers)."""
+        img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent)
         conf, b, i, j, mconf = self.coarse(img, pts, threshold=threshold)
         xy, var = self.fine(fine, pts[b, j], b, i, wc)
-        return dict(conf=conf, b=b, i=i, j=j, mconf=mconf, xy=xy, var=var, points3d=points_S3[j],
-                    coarse_shape=(hc, wc))
+        return dict(conf=conf, b=b, i=i, j=j, mconf=mconf, xy=xy, var=var, points3d=points_S3[j])
+
+    def forward_train(self, image_B3HW, points_S3, feats_SC, centre_3, extent, gt_b, gt_i, gt_j, fine_b=None,
+                      fine_i=None, fine_j=None) -> dict:
+        """Training pass: log dual-softmax confidence (B, L, S) for the coarse loss, and the fine heads run at
+        the given (ground-truth) pairs, so that the fine level learns before the coarse level is any good."""
+        img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent)
+        out = dict(log_conf=self.coarse.log_confidence(img, pts))
+        if fine_b is not None and len(fine_b):
+            out["xy"], out["var"] = self.fine(fine, pts[fine_b, fine_j], fine_b, fine_i, wc)
+        return out

@@ -1,0 +1,76 @@
+"""``gsvisloc train``."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .app import DebugOpt, DeviceOpt, JsonOpt, QuietOpt, app, guarded
+
+
+@app.command("train")
+@guarded("train")
+def train_cmd(
+    scenes: List[Path] = typer.Option(..., "--scenes", help="Scene folder (synth output, COLMAP model + images, "
+                                                            "or transforms.json); repeat for several."),
+    output: Path = typer.Option(..., "--output", "-o", help="Run folder: checkpoints, metrics.jsonl."),
+    preset: str = typer.Option("cpu", help="Model preset: cpu or paper."),
+    mode: str = typer.Option("single", help="single | multi | cross."),
+    test_scenes: Optional[List[Path]] = typer.Option(None, "--test-scenes", help="cross mode: held-out scenes."),
+    epochs: int = typer.Option(100, help="Epochs (passes over every training view)."),
+    lr: float = typer.Option(1e-4, help="Adam learning rate."),
+    batch_size: int = typer.Option(1, help="Views per step (they share one scene encoding)."),
+    image_size: Optional[str] = typer.Option(None, help="Training resolution WxH (default: the preset's)."),
+    fine: bool = typer.Option(True, "--fine/--no-fine", help="Train the fine level (the paper skips it for multi/cross)."),
+    minutes: Optional[float] = typer.Option(None, help="Stop (with a checkpoint) after this many minutes."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
+    backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
+    seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
+    device: str = DeviceOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
+):
+    """Train GSVisLoc; resumable, with validation (median error and recall at 5 cm / 5 deg) each epoch."""
+    import warnings
+
+    from stages.devices import resolve_device
+    from stages.errors import InputError
+    from stages.train import TrainConfig, Trainer
+
+    from .console import err, print_json, warn
+
+    w = h = None
+    if image_size:
+        try:
+            w, h = (int(v) for v in image_size.lower().split("x"))
+        except ValueError:
+            raise InputError(f"--image-size {image_size!r}: expected WxH") from None
+    cfg = TrainConfig(preset=preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
+                      image_height=h, fine=fine, seed=seed)
+    if (output / "last.safetensors").exists() and not resume:
+        raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device),
+                     log=(lambda s: None) if quiet else (lambda s: err.print(s, soft_wrap=True)))
+    for c in caught:
+        if not quiet and "random initialisation" in str(c.message):
+            warn(str(c.message))
+    if resume and tr.resume():
+        err.print(f"resumed at epoch {tr.epoch}, step {tr.global_step}") if not quiet else None
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    total = cfg.epochs * tr.steps_per_epoch
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeRemainingColumn(), console=err, disable=quiet or not err.is_terminal) as prog:
+        task = prog.add_task("training", total=total, completed=tr.global_step)
+
+        def on_step(rec):
+            prog.update(task, completed=rec["step"],
+                        description=f"epoch {rec['epoch']} loss {rec['loss']:.3f} (c {rec['loss_c']:.3f} f {rec['loss_f']:.3f})")
+
+        result = tr.fit(max_minutes=minutes, on_step=on_step)
+    result.update(run_dir=str(output), epoch=tr.epoch, global_step=tr.global_step, best_recall_5cm_5deg=tr.best)
+    if not quiet:
+        err.print(f"{result['stopped']}: epoch {tr.epoch}, step {tr.global_step}; checkpoints in {output}")
+    if json_out:
+        print_json(result)

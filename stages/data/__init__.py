@@ -1,0 +1,1 @@
+"""Training data: scenes with posed views (synth, COLMAP, transforms.json) and ground-truth matches."""

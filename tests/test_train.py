@@ -1,0 +1,111 @@
+"""Training: ground truth, losses, learning, resume."""
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from stages.data.gt import gt_matches
+from stages.nets.config import preset
+from stages.nets.losses import coarse_loss, fine_loss
+from stages.train import TrainConfig, Trainer
+
+TINY = preset("cpu").with_(num_gaussians=2000, num_points=200, kp_dims=(32, 64, 64), kp_groups=4, coarse_dim=64,
+                           fine_dim=32, attn_pairs=1, image_width=160, image_height=120)
+
+
+@pytest.fixture(scope="module")
+def tiny_synth(tmp_path_factory):
+    from stages import synth
+
+    out = tmp_path_factory.mktemp("tiny")
+    synth.run(synth.preset("tiny"), out)
+    return out
+
+
+def test_gt_matches_hand_built_scene():
+    K = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
+    pose = np.c_[np.eye(3), np.zeros(3)]
+    depth = np.full((120, 160), 2.0, np.float32)  # a wall at z = 2
+    pts = np.array([
+        [0.0, 0.0, 2.0],     # on the wall: visible, projects to (80, 60)
+        [0.0, 0.0, 4.0],     # behind the wall on the same ray: hidden
+        [0.5, 0.2, 2.05],    # visible within 5 %
+        [5.0, 0.0, 2.0],     # outside the image
+        [0.0, 0.0, -2.0],    # behind the camera
+    ])
+    gt = gt_matches(pts, pose, K, (160, 120), (80, 60), depth)
+    assert list(gt.j_ids) == [0, 2] and gt.num_in_view == 3
+    # network image at half size: (80, 60) -> (40, 30), coarse cell (5, 3) of a 10-wide grid
+    assert np.allclose(gt.xy[0], [40, 30]) and gt.i_ids[0] == 3 * 10 + 5
+    u = (100 * 0.5 / 2.05 + 80) / 2
+    v = (100 * 0.2 / 2.05 + 60) / 2
+    assert np.allclose(gt.xy[1], [u, v], atol=1e-4) and gt.i_ids[1] == int(v // 8) * 10 + int(u // 8)
+
+
+def test_losses_hand_computed_and_differentiable():
+    logc = torch.log(torch.tensor([[[0.5, 0.1], [0.2, 0.25]]])).requires_grad_()
+    b, i, j = torch.tensor([0, 0]), torch.tensor([0, 1]), torch.tensor([0, 1])
+    lc = coarse_loss(logc, b, i, j)
+    assert lc.item() == pytest.approx(-(np.log(0.5) + np.log(0.25)) / 2)
+    lc.backward()
+    assert logc.grad[0, 0, 0] == pytest.approx(-0.5) and logc.grad[0, 0, 1] == 0
+    assert coarse_loss(logc, b[:0], i[:0], j[:0]).item() == 0
+    xy = torch.tensor([[1.0, 1.0], [4.0, 0.0]], requires_grad=True)
+    var = torch.tensor([1.0, 4.0])
+    target = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+    lf = fine_loss(xy, var, target)
+    w = np.array([1.0, 0.25]) / 0.625
+    assert lf.item() == pytest.approx((w[0] * 1 + w[1] * 4) / 2)
+    lf.backward()
+    assert xy.grad is not None and torch.isfinite(xy.grad).all()
+
+
+def make_trainer(scene, run_dir, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cfg = TrainConfig(epochs=2, lr=1e-3, val_views=2, checkpoint_every=1000, **kw)
+        return Trainer(cfg, [scene], run_dir, model_config=TINY)
+
+
+def test_a_few_steps_lower_the_loss(tiny_synth, tmp_path):
+    tr = make_trainer(tiny_synth, tmp_path / "run", colour_jitter=0.0)
+    before = tr.train_step(0, 0, update=False)
+    assert before["num_gt"] > 5 and np.isfinite(before["loss"])
+    for _ in range(12):
+        tr.train_step(0, 0)
+    after = tr.train_step(0, 0, update=False)
+    assert after["loss_c"] < 0.9 * before["loss_c"]
+
+
+def test_resume_takes_the_same_next_step(tiny_synth, tmp_path):
+    a = make_trainer(tiny_synth, tmp_path / "a")
+    for k in range(2):
+        a.train_step(0, k)
+        a.step_in_epoch, a.global_step = k + 1, k + 1
+    a.save()
+    next_a = a.train_step(0, 2)
+    b = make_trainer(tiny_synth, tmp_path / "a")
+    assert b.resume() and (b.epoch, b.step_in_epoch, b.global_step) == (0, 2, 2)
+    next_b = b.train_step(0, 2)
+    assert next_b["loss"] == pytest.approx(next_a["loss"], rel=1e-5)
+    for (k, va), vb in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        torch.testing.assert_close(va, vb, rtol=1e-4, atol=1e-6, msg=k)
+
+
+def test_fit_runs_an_epoch_with_validation_and_checkpoints(tiny_synth, tmp_path):
+    import json
+
+    tr = make_trainer(tiny_synth, tmp_path / "run", batch_size=2)
+    tr.cfg.__class__  # frozen config; epochs=2
+    res = tr.fit(max_minutes=None)
+    assert res["stopped"] == "done" and tr.epoch == 2
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    vals = [x for x in lines if "val" in x]
+    assert len(vals) == 2 and "th0.2" in vals[0]["val"]
+    assert sum("loss" in x for x in lines) == 2 * tr.steps_per_epoch
+    assert (tmp_path / "run" / "last.safetensors").exists() and (tmp_path / "run" / "best.safetensors").exists()
+    from stages.nets.weights import load_model
+
+    model, _ = load_model(tmp_path / "run" / "last.safetensors")
+    assert model.cfg == TINY
