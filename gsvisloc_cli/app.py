@@ -21,8 +21,8 @@ The pipeline, one stage per subcommand, each reading and writing an HDF5/JSON ar
   query images + queries_with_intrinsics.txt ------------------------+--match--> matches.h5
   matches.h5 --pnp--> poses.h5 --refine--> refined.h5 --evaluate--> metrics.json
 
-Available in this version: prep-gs. The later stages (encode-scene, match, pnp, refine, evaluate,
-localize, render, synth, train) are being built; see README.md for their status.
+`localize` runs the whole chain with caching; `demo` shows it on a synthetic room; `train` learns the
+network; `synth` makes posed synthetic scenes and `render` renders a 3DGS at given poses.
 """
 
 app = typer.Typer(help=PIPELINE, no_args_is_help=True, add_completion=False, rich_markup_mode=None,
@@ -78,11 +78,15 @@ def _main(version: bool = typer.Option(False, "--version", callback=_version, is
     pass
 
 
-# The commands live one module per stage (cmd_*.py) and register themselves on ``app``.
-from . import cmd_match  # noqa: E402,F401
-from . import cmd_pose  # noqa: E402,F401
-from . import cmd_prep_gs  # noqa: E402,F401
-from . import cmd_train  # noqa: E402,F401
+# The commands live one module per stage (cmd_*.py) and register themselves on ``app``, in pipeline order.
+from . import cmd_prep_gs  # noqa: E402,F401  prep-gs
+from . import cmd_match  # noqa: E402,F401  encode-scene, match
+from . import cmd_pose  # noqa: E402,F401  pnp, evaluate, refine
+from . import cmd_localize  # noqa: E402,F401  localize, merge
+from . import cmd_demo  # noqa: E402,F401  demo
+from . import cmd_train  # noqa: E402,F401  train
+from . import cmd_synth  # noqa: E402,F401  synth
+from . import cmd_render  # noqa: E402,F401  render
 
 
 def main() -> None:

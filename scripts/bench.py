@@ -107,11 +107,164 @@ def bench_prep_gs(args) -> str:
     ])
 
 
+def _raster_view(n: int, width: int, sh_degree: int = 3):
+    """n random Gaussians in a 2-unit cube seen from 3 units away (all inside the view at 640x480, f = 525)."""
+    import numpy as np
+
+    from stages.gaussians.random import random_gaussians
+    from stages.geometry import parse_camera
+
+    height = width * 3 // 4
+    f = 525.0 * width / 640
+    cam = parse_camera(f"PINHOLE {width} {height} {f} {f} {width / 2} {height / 2}")
+    pose = np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]])
+    return random_gaussians(n, sh_degree=sh_degree, seed=0, extent=2.0), cam, pose
+
+
+def torch_tile_composite(p, width: int, height: int, background_3, tiles):
+    """The baseline: a Python loop over tiles, each composited with dense torch ops.
+
+    Per tile: alpha (G, P) for its G depth-sorted Gaussians and P pixels, the same skip and stop rules
+    (cumprod of 1 - alpha; T only falls, so 'before the stop' is T_after >= 1e-4), weights alpha * T_before.
+    Returns {tile: (rgb (P, 3), alpha (P,))}.
+    """
+    import numpy as np
+    import torch
+
+    xy, conic = torch.from_numpy(p.xy_N2), torch.from_numpy(p.conic_N3)
+    opac, rgb = torch.from_numpy(p.opac_N), torch.from_numpy(p.rgb_N3)
+    bg = torch.as_tensor(np.asarray(background_3, np.float32))
+    out = {}
+    for tile in tiles:
+        x0, y0 = (tile % p.tiles_x) * 16, (tile // p.tiles_x) * 16
+        jj, ii = torch.meshgrid(torch.arange(y0, min(y0 + 16, height)), torch.arange(x0, min(x0 + 16, width)),
+                                indexing="ij")
+        pix = torch.stack([ii.reshape(-1), jj.reshape(-1)], 1).float() + 0.5  # (P, 2)
+        ids = torch.from_numpy(p.ids_I[p.offsets_T[tile]:p.offsets_T[tile + 1]].astype(np.int64))
+        d = xy[ids][:, None, :] - pix[None]  # (G, P, 2)
+        c = conic[ids]  # (G, 3)
+        power = -0.5 * (c[:, :1] * d[..., 0] ** 2 + c[:, 2:] * d[..., 1] ** 2) - c[:, 1:2] * d[..., 0] * d[..., 1]
+        alpha = torch.clamp_max(opac[ids, None] * torch.exp(power), 0.99)  # (G, P)
+        alpha = torch.where((power <= 0) & (alpha >= 1 / 255), alpha, torch.zeros(()))
+        t_after = torch.cumprod(1 - alpha, 0)
+        t_before = torch.cat([torch.ones_like(t_after[:1]), t_after[:-1]], 0)
+        w = alpha * t_before * (t_after >= 1e-4)  # (G, P)
+        a = w.sum(0)
+        out[tile] = ((w.T @ rgb[ids]) + (1 - a)[:, None] * bg, a)
+    return out
+
+
+_RASTER_CHILD = """
+import sys, time, numpy as np
+sys.path.insert(0, {root!r}); sys.argv = ["bench"]
+t0 = time.perf_counter()
+from stages.raster import render
+t1 = time.perf_counter()
+sys.path.insert(0, {scripts!r}); from bench import _raster_view
+g, cam, pose = _raster_view({n}, {width})
+t2 = time.perf_counter(); render(g, cam, pose); t3 = time.perf_counter(); render(g, cam, pose); t4 = time.perf_counter()
+print(t1 - t0, t3 - t2, t4 - t3)
+"""
+
+
+@case("raster")
+def bench_raster(args) -> str:
+    import numpy as np
+
+    from stages.raster import cpu, kernels, render
+
+    def child(n: int, width: int, cache_dir: str) -> list[float]:
+        """(import seconds, first render, second render) in a fresh process using numba cache ``cache_dir``."""
+        code = _RASTER_CHILD.format(root=str(ROOT), scripts=str(ROOT / "scripts"), n=n, width=width)
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+        return [float(v) for v in out.stdout.split()]
+
+    def child_rss(n: int, width: int) -> float:
+        code = _RASTER_CHILD.format(root=str(ROOT), scripts=str(ROOT / "scripts"), n=n, width=width)
+        return child_peak_rss_mb([sys.executable, "-c", code])[1]
+
+    load0 = os.getloadavg()[0]
+    # compile vs cached vs warm: children with a fresh numba cache, then with the one they filled
+    with tempfile.TemporaryDirectory() as d:
+        imp, first_compile, warm_c = child(1000, 640, d)
+        _, first_cached, _ = child(1000, 640, d)
+    rows = []
+    g, cam, pose = _raster_view(300_000, 640)
+    K, R, t = np.asarray(cam.calibration_matrix()), pose[:, :3], pose[:, 3]
+    render(g, cam, pose, backend="cpu")  # warm-up
+    t_fast = best_of(lambda: render(g, cam, pose, backend="cpu"), args.repeat)
+    t_proj = best_of(lambda: cpu.project_and_bin(g, K, R, t, 640, 480), args.repeat)
+    p = cpu.project_and_bin(g, K, R, t, 640, 480)
+    in_view = float((p.rect_N4[:, 2] > p.rect_N4[:, 0]).mean())
+    # the torch baseline on every 8th tile, extrapolated to all tiles by their share of tile-Gaussian pairs
+    num_tiles = p.tiles_x * p.tiles_y
+    tiles = list(range(0, num_tiles, 8))
+    t0 = time.perf_counter()
+    base = torch_tile_composite(p, 640, 480, (0, 0, 0), tiles)
+    t_base_part = time.perf_counter() - t0
+    pairs = np.diff(p.offsets_T)
+    share = pairs[tiles].sum() / pairs.sum()
+    t_base = t_base_part / share
+    ref = render(g, cam, pose, backend="cpu")
+    diff = max(float(np.abs(base[k][0].numpy() - ref.rgb_HW3[(k // p.tiles_x) * 16:(k // p.tiles_x) * 16 + 16,
+                                                               (k % p.tiles_x) * 16:(k % p.tiles_x) * 16 + 16]
+                               .reshape(-1, 3)).max()) for k in tiles)
+    speedup = (t_proj + t_base) / t_fast
+    rss300, rss1m = child_rss(300_000, 640), child_rss(1_000_000, 640)
+    rows += [
+        f"### Rasterizer (`stages.raster.render`, CPU numba backend, {kernels.TILE}x{kernels.TILE} tiles)",
+        "",
+        f"Scene: `random_gaussians(n, sh_degree=3, seed=0, extent=2)` seen from 3 units, f = 525 px at 640x480 "
+        f"({100 * in_view:.1f}% of the 300K Gaussians reach a tile; {len(p.ids_I):,} tile-Gaussian pairs). "
+        f"Best of {args.repeat} after a warm-up.",
+        "",
+        "| measure | value | target | holds |",
+        "|---|---|---|---|",
+        f"| render 300K @ 640x480 | {t_fast:.3f} s | <= 1.0 s | {'yes' if t_fast <= 1.0 else 'NO'} |",
+        f"| of which projection + sort + binning | {t_proj:.3f} s | | |",
+        f"| per-tile torch compositing loop (baseline; {len(tiles)} of {num_tiles} tiles run, "
+        f"{100 * share:.1f}% of the pairs, extrapolated) + the same projection | {t_proj + t_base:.2f} s | | |",
+        f"| speed-up over the baseline | {speedup:.1f}x | >= 10x | {'yes' if speedup >= 10 else 'NO'} |",
+        f"| baseline vs fast path on the tiles run (max abs rgb difference) | {diff:.1e} | | |",
+        f"| peak RSS of a process rendering 300K @ 640x480 (incl. the scene) | {rss300:.0f} MB | < 2048 MB | "
+        f"{'yes' if rss300 < 2048 else 'NO'} |",
+        f"| peak RSS of a process rendering 1M @ 640x480 | {rss1m:.0f} MB | < 2048 MB | "
+        f"{'yes' if rss1m < 2048 else 'NO'} |",
+        f"| `from stages.raster import render`, fresh process (numba loads at the first render) | {imp:.2f} s | | |",
+        f"| first render in a process, numba cache empty (import numba + JIT compile) | {first_compile:.2f} s | | |",
+        f"| first render in a process, numba cache filled (import numba + load) | {first_cached:.2f} s | | |",
+        f"| a later render of the same 1K-Gaussian view | {warm_c * 1000:.0f} ms | | |",
+        "",
+        "| Gaussians | resolution | time | pairs |",
+        "|---|---|---|---|",
+    ]
+    for n, width in [(100_000, 640), (300_000, 640), (1_000_000, 640), (300_000, 320), (300_000, 1280)]:
+        g, cam, pose = _raster_view(n, width)
+        render(g, cam, pose, backend="cpu")
+        tt = best_of(lambda: render(g, cam, pose, backend="cpu"), args.repeat)
+        K, R, t = np.asarray(cam.calibration_matrix()), pose[:, :3], pose[:, 3]
+        pairs = len(cpu.project_and_bin(g, K, R, t, cam.width, cam.height).ids_I)
+        rows.append(f"| {n:,} | {cam.width}x{cam.height} | {tt:.3f} s | {pairs:,} |")
+    rows += ["", f"1-minute load average before / after this case: {load0:.2f} / {os.getloadavg()[0]:.2f} (2 cores: "
+             "other work on the machine shows up directly in these times)."]
+    return "\n".join(rows)
+
+
+@case("match")
+def _bench_match(args) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_match import bench_match
+
+    return bench_match(args)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("case", choices=sorted(CASES) + ["all"])
     ap.add_argument("--gaussians", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--presets", default="cpu,paper", help="match case: which model presets")
     args = ap.parse_args()
     names = sorted(CASES) if args.case == "all" else [args.case]
     print(f"Machine: {machine()}; {time.strftime('%Y-%m-%d')}\n")

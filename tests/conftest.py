@@ -28,3 +28,15 @@ def _private_hash_cache(tmp_path_factory, monkeypatch):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def small_room(tmp_path_factory):
+    """A synthetic room at 320x240 with 30K Gaussians, 2 train + 4 test views (made once per session)."""
+    from stages import synth
+
+    out = tmp_path_factory.mktemp("small_room")
+    cfg = synth.preset("default", num_gaussians=30_000, num_train=2, num_test=4, width=320, height=240,
+                       focal=262.5, max_track_points=500)
+    synth.run(cfg, out)
+    return out

@@ -1,0 +1,113 @@
+"""``gsvisloc localize`` and ``gsvisloc merge``."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .app import DebugOpt, DeviceOpt, JsonOpt, OverwriteOpt, QuietOpt, app, guarded
+
+
+@app.command("localize")
+@guarded("localize")
+def localize_cmd(
+    scene: Path = typer.Option(..., "--scene", help="The 3DGS (.ply, .splat or INRIA output folder)."),
+    query: Optional[Path] = typer.Option(None, "--query", help="One query image."),
+    camera: Optional[str] = typer.Option(None, "--camera", help="Its camera 'MODEL W H params...' (else EXIF, "
+                                                                "else a 60 degree field of view)."),
+    queries: Optional[Path] = typer.Option(None, "--queries", help="hloc query list 'name MODEL W H params...'."),
+    images: Optional[Path] = typer.Option(None, "--images", help="Folder the query names are relative to."),
+    model: Path = typer.Option(..., "--model", "-m", help="Model checkpoint (NAME.safetensors + NAME.json)."),
+    output: Path = typer.Option(..., "--output", "-o", help="Output folder (every stage's artifact, poses.txt)."),
+    refine_iterations: int = typer.Option(3, help="GS-CPR iterations (0: PnP poses only)."),
+    shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="Ground truth to evaluate against (COLMAP, hloc, "
+                                                         "transforms.json)."),
+    device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
+    debug: bool = DebugOpt,
+):
+    """The whole chain: prep-gs, encode-scene, match, pnp, refine; cached and resumable in OUTPUT."""
+    from rich.table import Table
+
+    from stages import localize, match, pnp
+    from stages.errors import InputError
+    from stages.geometry import read_queries
+    from stages.images import single_query_camera
+
+    from .console import err, print_json, warn
+
+    if (query is None) == (queries is None):
+        raise InputError("give exactly one of --query IMG or --queries LIST --images DIR")
+    if query is not None:
+        cam, warning = single_query_camera(query, camera)
+        if warning and not quiet:
+            warn(warning)
+        qdict, folder = {query.name: cam}, query.parent
+    else:
+        if images is None:
+            raise InputError("--queries needs --images DIR")
+        qdict, folder = read_queries(queries), images
+    cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, device=device)
+    paths = localize.run(cfg, scene, qdict, folder, model, output, shard=match.parse_shard(shard),
+                         overwrite=overwrite)
+    final = paths.get("refined", paths["poses"])
+    res, first = pnp.read_results(final), pnp.read_results(paths["poses"])
+    summary = {"poses_txt": str(paths["poses_txt"]), "artifacts": {k: str(v) for k, v in paths.items()},
+               "queries": {n: {"success": r["success"], "reason": r["reason"], "pnp_inliers": first[n]["num_inliers"],
+                               "refine_inliers": r["num_inliers"] if "refined" in paths else None}
+                           for n, r in res.items()}}
+    if gt is not None:
+        from stages import evaluate
+
+        m = evaluate.run(evaluate.EvalConfig(), final, gt, output / "metrics.json", plot=output / "cdf.png")
+        m0 = evaluate.run(evaluate.EvalConfig(), paths["poses"], gt, output / "metrics_pnp.json")
+        summary["metrics"] = {"pnp": evaluate._json_safe({k: v for k, v in m0.items() if k != "per_query"}),
+                              "final": evaluate._json_safe({k: v for k, v in m.items() if k != "per_query"})}
+        for n, q in summary["queries"].items():
+            q.update(t_cm=m["per_query"][n]["t_cm"], r_deg=m["per_query"][n]["r_deg"])
+    if not quiet:
+        t = Table(title=f"localize: {sum(q['success'] for q in summary['queries'].values())}/{len(res)} localized "
+                        f"-> {paths['poses_txt']}", title_justify="left")
+        for c in ("query", "pnp inliers", "refine inliers", "status") + (("error",) if gt is not None else ()):
+            t.add_column(c)
+        for n, q in summary["queries"].items():
+            row = [n, str(q["pnp_inliers"]), str(q["refine_inliers"] if q["refine_inliers"] is not None else "-"),
+                   "ok" if q["success"] else q["reason"]]
+            if gt is not None:
+                row.append(f"{q['t_cm']:.2f} cm / {q['r_deg']:.2f}°")
+            t.add_row(*row)
+        err.print(t)
+        if gt is not None:
+            for k in ("pnp", "final"):
+                mm = summary["metrics"][k]
+                err.print(f"{k}: median {mm['median_t_cm']} cm / {mm['median_r_deg']}°, "
+                          f"{100 * mm['recall']['5cm_5deg']:.1f}% within 5 cm / 5°", soft_wrap=True)
+    if json_out:
+        print_json(summary)
+
+
+@app.command("merge")
+@guarded("merge")
+def merge_cmd(
+    inputs: List[Path] = typer.Argument(..., help="Sharded matches/poses files of one scene."),
+    output: Path = typer.Option(..., "--output", "-o", help="The merged file (poses also get OUTPUT.txt)."),
+    json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
+):
+    """Join the outputs of `--shard K/N` runs into one file."""
+    from stages import localize
+    from stages.artifacts import open_h5, query_names
+
+    from .console import err, print_json
+
+    path = localize.merge(inputs, output)
+    import h5py
+
+    with h5py.File(path) as f:
+        fmt = str(f.attrs["format"])
+    with open_h5(path, fmt) as f:
+        n = len(query_names(f))
+    if not quiet:
+        err.print(f"merged {len(inputs)} files, {n} queries -> {path}")
+    if json_out:
+        print_json({"output": str(path), "num_queries": n, "inputs": [str(p) for p in inputs]})

@@ -1,0 +1,100 @@
+"""``localize``: prep-gs -> encode-scene -> match -> pnp -> refine in one call, every artifact cached in
+OUT_DIR so that a rerun (or a killed run) continues where it stopped:
+
+  OUT_DIR/scene.h5, scene_feats.h5, matches.h5, poses.h5 (+ poses_pnp.txt), refined.h5, poses.txt
+
+With ``shard = (K, N)`` the per-query artifacts get a ``.K-of-N`` suffix; ``merge`` joins the shards.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    refine_iterations: int = 3   # 0: no refinement
+    pnp_max_error: float = 8.0
+    refine_max_error: float = 4.0
+    threshold: float | None = None
+    device: str = "auto"
+
+
+def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path,
+        out_dir: str | Path, shard: tuple[int, int] | None = None, overwrite: bool = False,
+        progress: Callable[[str, int, int], None] | None = None) -> dict[str, Path]:
+    from . import encode_scene, match, pnp, prep_gs, refine
+    from .gaussians import resolve_scene_path
+    from .nets.weights import checkpoint_paths
+    import json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sfx = "" if shard is None else f".{shard[0]}-of-{shard[1]}"
+    src = resolve_scene_path(scene)
+    weights, cfg_path = checkpoint_paths(model)
+    if not cfg_path.is_file():
+        raise InputError("model checkpoint file not found (expected NAME.safetensors with NAME.json)", cfg_path)
+    mcfg = json.loads(cfg_path.read_text())["model"]
+    p = {}
+    step = (lambda name: (lambda d, n: progress(name, d, n))) if progress else (lambda name: None)
+    p["scene"] = prep_gs.run(prep_gs.PrepConfig(min_opacity=mcfg["min_opacity"]), src, out / "scene.h5",
+                             overwrite=overwrite)
+    p["scene_features"] = encode_scene.run(encode_scene.EncodeConfig(device=cfg.device), p["scene"], model,
+                                           out / "scene_feats.h5", overwrite=overwrite)
+    p["matches"] = match.run(match.MatchConfig(threshold=cfg.threshold, device=cfg.device), p["scene_features"],
+                             queries, images, model, out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard,
+                             progress=step("matching"))
+    p["poses"] = pnp.run(pnp.PnPConfig(max_error=cfg.pnp_max_error), p["matches"], out / f"poses{sfx}.h5",
+                         out / f"poses_pnp{sfx}.txt", overwrite=overwrite, progress=step("pnp"))
+    final = out / f"poses{sfx}.txt"
+    if cfg.refine_iterations > 0:
+        p["refined"] = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations,
+                                                      max_error=cfg.refine_max_error), p["poses"], src, images,
+                                  out / f"refined{sfx}.h5", poses_txt=final, overwrite=overwrite,
+                                  progress=step("refining"))
+    else:
+        pnp.write_poses_txt(p["poses"], final)
+    p["poses_txt"] = final
+    return p
+
+
+def merge(inputs: list[str | Path], output: str | Path) -> Path:
+    """Join sharded poses/refined (or matches) files of one scene into one; the formats and scene_ids must agree."""
+    import shutil
+
+    import h5py
+
+    from .artifacts import atomic_path, open_h5, query_names
+
+    inputs = [Path(x) for x in inputs]
+    if not inputs:
+        raise InputError("merge needs at least one input file")
+    with h5py.File(inputs[0], "r") as f:
+        fmt = str(f.attrs.get("format", ""))
+    if fmt not in ("matches", "poses"):
+        raise InputError(f"is a {fmt or 'non-gsvisloc'} file; merge joins matches or poses files", inputs[0])
+    with open_h5(inputs[0], fmt) as f:
+        scene_id = str(f.attrs["scene_id"])
+    seen: dict[str, Path] = {}
+    output = Path(output)
+    with atomic_path(output) as tmp:
+        shutil.copyfile(inputs[0], tmp)
+        with h5py.File(tmp, "a") as dst:
+            for n in query_names(dst):
+                seen[n] = inputs[0]
+            for src in inputs[1:]:
+                with open_h5(src, fmt, scene_id=scene_id) as f:
+                    for n in query_names(f):
+                        if n in seen:
+                            raise InputError(f"query {n!r} is in both {seen[n]} and this file", src)
+                        f.copy(f[n], dst, name=n)
+                        seen[n] = src
+    if fmt == "poses":
+        from .pnp import write_poses_txt
+
+        write_poses_txt(output, output.with_suffix(".txt"))
+    return output

@@ -1,0 +1,79 @@
+"""GS-CPR refinement on a synthetic room: perturbed poses get much closer to the truth."""
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from gsvisloc_cli.app import app
+from stages import evaluate, refine
+from stages.geometry import read_poses, rigid_from_matrix, rotmat_from_wxyz, write_poses
+
+runner = CliRunner()
+
+
+def perturb(gt: dict, cm: float, deg: float, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    out = {}
+    for n, r in gt.items():
+        M = np.asarray(r.matrix())
+        R, c = M[:, :3], -M[:, :3].T @ M[:, 3]
+        d = rng.normal(size=3)
+        ax = rng.normal(size=3)
+        ax /= np.linalg.norm(ax)
+        a = np.radians(deg)
+        R2 = rotmat_from_wxyz([np.cos(a / 2), *(np.sin(a / 2) * ax)]) @ R
+        c2 = c + d / np.linalg.norm(d) * cm / 100
+        out[n] = rigid_from_matrix(np.c_[R2, -R2 @ c2])
+    return out
+
+
+def test_lift_inverts_projection():
+    K = np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]])
+    R = rotmat_from_wxyz([0.9, 0.1, 0.3, 0.1])
+    t = np.array([0.2, -0.1, 1.0])
+    X = np.array([[0.1, 0.2, 2.0], [-0.3, 0.1, 3.0]])
+    Xc = X @ R.T + t
+    uv = (Xc @ K.T)[:, :2] / Xc[:, 2:]
+    depth = np.zeros((240, 320), np.float32)
+    ij = np.floor(uv).astype(int)
+    depth[ij[:, 1], ij[:, 0]] = Xc[:, 2]
+    alpha = (depth > 0).astype(np.float32)
+    Xw, ok = refine.lift(uv, depth, alpha, K, np.c_[R, t], 0.5)
+    assert ok.all() and np.allclose(Xw, X, atol=1e-5)
+    _, ok = refine.lift(np.array([[5.5, 5.5], [400.0, 5.0]]), depth, alpha, K, np.c_[R, t], 0.5)
+    assert not ok.any()  # no depth there / outside the image
+
+
+def test_refine_shrinks_perturbed_errors(small_room, tmp_path):
+    gt = read_poses(small_room / "gt_test.txt")
+    write_poses(tmp_path / "pert.txt", perturb(gt, 5.0, 2.0))
+    out = refine.run(refine.RefineConfig(), tmp_path / "pert.txt", small_room / "scene.ply", small_room / "images",
+                     tmp_path / "ref.h5", queries=small_room / "queries_with_intrinsics.txt")
+    before = evaluate.run(evaluate.EvalConfig(), tmp_path / "pert.txt", small_room / "gt_test.txt")
+    after = evaluate.run(evaluate.EvalConfig(), out, small_room / "gt_test.txt")
+    assert before["median_t_cm"] == pytest.approx(5.0) and before["median_r_deg"] == pytest.approx(2.0)
+    assert after["num_localized"] == len(gt)
+    assert after["median_t_cm"] < before["median_t_cm"] / 3 and after["median_r_deg"] < before["median_r_deg"] / 3
+    with h5py.File(out) as f:
+        g = f["test/000.png"]
+        assert g["iter_cam_from_world"].shape == (3, 3, 4) and g["iter_accepted"][...].dtype == bool
+        assert np.allclose(g["initial_cam_from_world"][...], read_poses(tmp_path / "pert.txt")["test/000.png"].matrix())
+    assert set(read_poses(tmp_path / "ref.txt")) == set(gt)
+
+
+def test_refine_cli_keeps_failed_inputs_failed(small_room, tmp_path):
+    gt = read_poses(small_room / "gt_test.txt")
+    some = dict(list(perturb(gt, 2.0, 1.0).items())[:1])  # one query has a pose, the others none
+    write_poses(tmp_path / "p.txt", some)
+    r = runner.invoke(app, ["refine", str(tmp_path / "p.txt"), "--scene", str(small_room / "scene.ply"),
+                            "--images", str(small_room / "images"), "--queries",
+                            str(small_room / "queries_with_intrinsics.txt"), "-o", str(tmp_path / "r.h5"),
+                            "--iterations", "1", "--json", "-q"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(tmp_path / "r.h5") as f:
+        names = sorted(gt)
+        assert bool(f[names[0]]["success"][()]) and "cam_from_world" in f[names[0]]
+        for n in names[1:]:
+            assert not bool(f[n]["success"][()]) and "no initial pose" in f[n].attrs["reason"]
+            assert "cam_from_world" not in f[n]
