@@ -77,8 +77,9 @@ def bench_prep_gs(args) -> str:
         t_read = best_of(lambda: np.fromfile(ply, dtype=np.uint8), args.repeat)
         cfg = prep_gs.PrepConfig()
         os.environ["GSVISLOC_CACHE_DIR"] = str(Path(d) / "cache")  # a fresh sha256 cache: the first run hashes
-        t_first = best_of(lambda: prep_gs.run(cfg, ply, out, overwrite=True), 1)
-        t_stage = best_of(lambda: prep_gs.run(cfg, ply, out, overwrite=True), args.repeat)
+        outs = iter(Path(d) / f"scene{i}.h5" for i in range(1000))  # a new output each time, as for a new scene
+        t_first = best_of(lambda: prep_gs.run(cfg, ply, next(outs)), 1)
+        t_stage = best_of(lambda: prep_gs.run(cfg, ply, next(outs)), args.repeat)
         os.environ["GSVISLOC_CACHE_DIR"] = "off"
         t_hash = best_of(lambda: sha256_file(ply), args.repeat)
         torch_loaded = "torch" in sys.modules
@@ -98,7 +99,7 @@ def bench_prep_gs(args) -> str:
         f"| sha256 of the PLY alone (the scene_id) | {t_hash:.3f} s | | |",
         f"| `stages.prep_gs.run`, first run on the file (hashes it) | {t_first:.3f} s | "
         f"<= 2x baseline ({t_first / t_read:.2f}x) | {'yes' if t_first / t_read <= 2 else 'NO'} |",
-        f"| `stages.prep_gs.run`, rerun (sha256 from the cache) | {t_stage:.3f} s | "
+        f"| `stages.prep_gs.run`, again on the same PLY (sha256 from the cache) | {t_stage:.3f} s | "
         f"<= 2x baseline ({ratio:.2f}x) | {'yes' if ratio <= 2 else 'NO'} |",
         f"| `gsvisloc prep-gs` as a process (incl. interpreter start-up) | {t_cli:.3f} s | | |",
         f"| peak RSS of the process | {rss:.0f} MB | <= file + 300 MB = {size_mb + 300:.0f} MB | "

@@ -62,10 +62,11 @@ PRESETS = {
     # the paper's numbers (section 4, implementation details)
     "paper": ModelConfig(),
     # sized for a 2-core CPU: a smaller backbone (convformer_s18: 0.09 s vs 0.74 s for b36 at 480x480 here),
-    # half the widths, a quarter of the scene tokens, linear attention
-    "cpu": ModelConfig(name="cpu", backbone="convformer_s18", coarse_dim=256, fine_dim=64, num_gaussians=30_000,
+    # half the widths, 20K instead of 100K Gaussians and a quarter of the scene tokens, 2 instead of 4
+    # (self, cross) pairs, linear attention
+    "cpu": ModelConfig(name="cpu", backbone="convformer_s18", coarse_dim=256, fine_dim=64, num_gaussians=20_000,
                        kp_dims=(64, 128, 256), kp_groups=16, num_points=2048, max_neighbors=(24, 24, 24),
-                       attn_heads=8, attn_pairs=4, attn_backend="linear", fine_heads=4),
+                       attn_heads=8, attn_pairs=2, attn_backend="linear", fine_heads=4),
 }
 
 
