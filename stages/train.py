@@ -297,8 +297,10 @@ class Trainer:
 
     def _log_jsonl(self, record: dict) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        from .evaluate import _json_safe
+
         with open(self.run_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
+            f.write(json.dumps(_json_safe(record)) + "\n")
 
     def fit(self, max_minutes: float | None = None, on_step: Callable[[dict], None] | None = None) -> dict:
         """Train until ``epochs`` are done or ``max_minutes`` pass (then checkpoint and return)."""

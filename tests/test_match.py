@@ -116,3 +116,22 @@ def test_match_without_camera_warns_fov(tmp_path, scene, model_path):
     assert "60 degree horizontal field of view" in r.stderr
     cam = h5py.File(tmp_path / "m.h5")["a.png"].attrs["camera"].split()
     assert cam[0] == "SIMPLE_PINHOLE" and float(cam[3]) == pytest.approx(160 / np.tan(np.radians(30)))
+
+
+def test_single_query_intrinsics_from_exif(tmp_path):
+    from PIL import Image
+
+    from stages.images import DEFAULT_FOV_DEG, single_query_camera
+
+    img = Image.fromarray(np.zeros((300, 400, 3), np.uint8))
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 28  # FocalLengthIn35mmFilm
+    img.save(tmp_path / "e.jpg", exif=exif)
+    cam, note = single_query_camera(tmp_path / "e.jpg", None)
+    assert cam.model.name == "SIMPLE_PINHOLE" and cam.params[0] == pytest.approx(28 / 35 * 400)
+    assert "EXIF" in note
+    img.save(tmp_path / "n.png")
+    cam, note = single_query_camera(tmp_path / "n.png", None)
+    assert cam.params[0] == pytest.approx(200 / np.tan(np.radians(DEFAULT_FOV_DEG / 2))) and "60 degree" in note
+    cam, note = single_query_camera(tmp_path / "n.png", "PINHOLE 400 300 300 300 200 150")
+    assert note is None and cam.model.name == "PINHOLE"

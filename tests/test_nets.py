@@ -231,3 +231,26 @@ def test_presets_are_frozen_and_checked():
         ModelConfig(attn_backend="fast")
     with pytest.raises(ValueError, match="multiple of 8"):
         ModelConfig(image_width=484)
+
+
+def test_backbone_weights_from_a_local_file(tmp_path):
+    """--backbone-weights FILE goes through timm's pretrained_cfg_overlay: the features-only backbone
+    carries exactly the file's tensors (timm names stage i of features_only models 'stages_i')."""
+    import re
+
+    import timm
+    from safetensors.torch import save_file
+
+    from stages.nets.image import create_backbone
+
+    torch.manual_seed(1)
+    full = timm.create_model("convformer_s18", pretrained=False).state_dict()
+    save_file({k: v.contiguous() for k, v in full.items()}, str(tmp_path / "cf.safetensors"))
+    b = create_backbone("convformer_s18", tmp_path / "cf.safetensors").state_dict()
+    assert len(b) > 50
+    for k, v in b.items():
+        assert torch.equal(v, full[re.sub(r"^stages_(\d+)", r"stages.\1", k)]), k
+    with pytest.warns(UserWarning, match="random initialisation"):
+        create_backbone("convformer_s18", None)
+    with pytest.raises(InputError, match="not found"):
+        create_backbone("convformer_s18", tmp_path / "missing.safetensors")
