@@ -91,7 +91,3 @@ from . import cmd_render  # noqa: E402,F401  render
 
 def main() -> None:
     app(prog_name="gsvisloc")
-
-
-if __name__ == "__main__":
-    main()

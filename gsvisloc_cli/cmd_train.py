@@ -34,7 +34,7 @@ def train_cmd(
 
     from stages.devices import resolve_device
     from stages.errors import InputError
-    from stages.train import TrainConfig, Trainer
+    from stages.train import TrainConfig, Trainer, init_distributed
 
     from .console import err, print_json, warn
 
@@ -48,6 +48,8 @@ def train_cmd(
                       image_height=h, fine=fine, seed=seed)
     if (output / "last.safetensors").exists() and not resume:
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
+    rank, world = init_distributed(resolve_device(device))
+    quiet = quiet or rank != 0  # under torchrun only rank 0 talks
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device),
@@ -69,8 +71,15 @@ def train_cmd(
                         description=f"epoch {rec['epoch']} loss {rec['loss']:.3f} (c {rec['loss_c']:.3f} f {rec['loss_f']:.3f})")
 
         result = tr.fit(max_minutes=minutes, on_step=on_step)
-    result.update(run_dir=str(output), epoch=tr.epoch, global_step=tr.global_step, best_recall_5cm_5deg=tr.best)
+    result.update(run_dir=str(output), epoch=tr.epoch, global_step=tr.global_step, best_recall_5cm_5deg=tr.best,
+                  world_size=world)
+    import os
+
+    if world > 1 and os.environ.get("GSVISLOC_DDP_CHECK"):  # each rank leaves its final weights, for tests
+        from safetensors.torch import save_file
+
+        save_file({k: v.contiguous() for k, v in tr.model.state_dict().items()}, str(output / f"ddp_rank{rank}.safetensors"))
     if not quiet:
         err.print(f"{result['stopped']}: epoch {tr.epoch}, step {tr.global_step}; checkpoints in {output}")
-    if json_out:
+    if json_out and rank == 0:
         print_json(result)

@@ -59,6 +59,32 @@ class TrainConfig:
         return cls(**d)
 
 
+def _dist_info() -> tuple[int, int]:
+    """(rank, world size) of a torch.distributed run (initialised by the caller, e.g. under torchrun)."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed(device: str) -> tuple[int, int]:
+    """Join the process group torchrun describes (WORLD_SIZE > 1): gloo on CPU, NCCL on CUDA."""
+    import os
+
+    import torch
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
+        return _dist_info()
+    dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    if device.startswith("cuda"):
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    else:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // dist.get_world_size()))
+    return _dist_info()
+
+
 def _rng(*keys: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(k) & 0xFFFFFFFF for k in keys]))
 
@@ -101,9 +127,15 @@ class Trainer:
         self.steps = [(si, vi) for si, s in enumerate(self.train_scenes) for vi in range(len(s.data.train))]
         if not self.steps:
             raise InputError("the training scenes have no training views")
-        self.steps_per_epoch = math.ceil(len(self.steps) / cfg.batch_size)
+        self.rank, self.world = _dist_info()
+        self.steps_per_epoch = math.ceil(len(self.steps) / (cfg.batch_size * self.world))
         torch.manual_seed(cfg.seed)
         self.model = GSVisLoc(mcfg, backbone_weights=backbone_weights).to(device)
+        if self.world > 1:  # every rank starts from rank 0's weights
+            import torch.distributed as dist
+
+            for p in self.model.state_dict().values():
+                dist.broadcast(p, 0)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         self.best = -1.0
@@ -173,8 +205,10 @@ class Trainer:
         from .nets.losses import coarse_loss, fine_loss
 
         self.model.train()
-        order = _rng(self.cfg.seed, epoch).permutation(len(self.steps))
+        order = self._epoch_order(epoch)
         picks = [self.steps[i] for i in order[k * self.cfg.batch_size:(k + 1) * self.cfg.batch_size]]
+        if not picks:  # the last step of an epoch may be empty on some ranks: take part in the all-reduce only
+            picks = [self.steps[order[0]]]
         si = picks[0][0]
         picks = [p for p in picks if p[0] == si]  # a step never mixes scenes
         s = self.train_scenes[si]
@@ -203,11 +237,34 @@ class Trainer:
         lf = fine_loss(out["xy"], out["var"], T(fxy).float()) if "xy" in out else lc * 0.0
         loss = lc + lf
         self.opt.zero_grad(set_to_none=True)
-        if len(gb) and update:
+        if update and self.world > 1:
+            # every rank reduces every gradient (zeros where it had no ground truth), then steps identically
+            import torch.distributed as dist
+
+            if len(gb):
+                loss.backward()
+            for p in self.model.parameters():
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                dist.all_reduce(p.grad)
+                p.grad /= self.world
+            self.opt.step()
+            for buf in self.model.buffers():  # BatchNorm statistics follow rank 0, as DDP's broadcast_buffers
+                dist.broadcast(buf, 0)
+        elif len(gb) and update:
             loss.backward()
             self.opt.step()
         return {"loss": float(loss.detach()), "loss_c": float(lc.detach()), "loss_f": float(lf.detach()), "num_gt": int(len(gb)),
                 "views": len(picks), "num_points": int(len(q_np))}
+
+    def _epoch_order(self, epoch: int) -> list[int]:
+        """This rank's share of the epoch's shuffled views (torch's DistributedSampler, seeded per run)."""
+        from torch.utils.data import DistributedSampler
+
+        sampler = DistributedSampler(range(len(self.steps)), num_replicas=self.world, rank=self.rank, shuffle=True,
+                                     seed=self.cfg.seed, drop_last=False)
+        sampler.set_epoch(epoch)
+        return list(sampler)
 
     # ---------------------------------------------------------------- validation
     def validate(self) -> dict:
@@ -249,7 +306,9 @@ class Trainer:
         return out
 
     # ---------------------------------------------------------------- checkpoints
-    def save(self, tag: str = "last") -> Path:
+    def save(self, tag: str = "last") -> Path | None:
+        if self.rank != 0:
+            return None
         from safetensors.torch import save_file
 
         from .artifacts import atomic_path
@@ -296,6 +355,8 @@ class Trainer:
         return True
 
     def _log_jsonl(self, record: dict) -> None:
+        if self.rank != 0:
+            return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         from .evaluate import _json_safe
 
@@ -323,11 +384,16 @@ class Trainer:
                 if max_minutes is not None and time.monotonic() - t0 > 60 * max_minutes:
                     self.save()
                     return {"stopped": "time budget", **last}
-            val = self.validate()
+            val = self.validate() if self.rank == 0 else {"recall_5cm_5deg": 0.0}
+            if self.world > 1:
+                import torch.distributed as dist
+
+                dist.barrier()
             self._log_jsonl({"epoch": self.epoch, "step": self.global_step, "val": val})
-            self.log(f"epoch {self.epoch}: " + ", ".join(
-                f"θ={k[2:]}: {v['median_t_cm']:.1f} cm/{v['median_r_deg']:.1f}°, {100 * v['recall_5cm_5deg']:.0f}% <5cm,5°"
-                for k, v in val.items() if k.startswith("th")))
+            if self.rank == 0:
+                self.log(f"epoch {self.epoch}: " + ", ".join(
+                    f"θ={k[2:]}: {v['median_t_cm']:.1f} cm/{v['median_r_deg']:.1f}°, {100 * v['recall_5cm_5deg']:.0f}% "
+                    "<5cm,5°" for k, v in val.items() if k.startswith("th")))
             self.epoch += 1
             self.step_in_epoch = 0
             if val["recall_5cm_5deg"] > self.best:

@@ -109,3 +109,31 @@ def test_fit_runs_an_epoch_with_validation_and_checkpoints(tiny_synth, tmp_path)
 
     model, _ = load_model(tmp_path / "run" / "last.safetensors")
     assert model.cfg == TINY
+
+
+def test_ddp_two_cpu_processes_end_with_identical_weights(tiny_synth, tmp_path):
+    """`torchrun --nproc_per_node 2 ... train`: gloo on CPU, views sharded, gradients averaged."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from safetensors.torch import load_file
+
+    run = tmp_path / "run"
+    env = {**os.environ, "GSVISLOC_DDP_CHECK": "1", "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
+           "gsvisloc_cli", "train", "--scenes", str(tiny_synth), "-o", str(run), "--epochs", "1",
+           "--image-size", "160x120", "--lr", "1e-3", "--json", "-q"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout[r.stdout.index("{"):])
+    assert out["world_size"] == 2 and out["global_step"] == 2  # 4 views, 2 ranks, 1 view per step
+    a, b = load_file(str(run / "ddp_rank0.safetensors")), load_file(str(run / "ddp_rank1.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    first = load_file(str(run / "last.safetensors"))
+    assert all(torch.equal(first[k], a[k]) for k in a)  # rank 0's checkpoint is the shared state
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert sum('"loss"' in x for x in lines) == 2  # only rank 0 writes
