@@ -24,6 +24,7 @@ def localize_cmd(
     shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
     gt: Optional[Path] = typer.Option(None, "--gt", help="Ground truth to evaluate against (COLMAP, hloc, "
                                                          "transforms.json)."),
+    viz: Optional[Path] = typer.Option(None, "--viz", help="Write per-query pictures (see refine --viz)."),
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
     debug: bool = DebugOpt,
 ):
@@ -50,7 +51,7 @@ def localize_cmd(
         qdict, folder = read_queries(queries), images
     cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, device=device)
     paths = localize.run(cfg, scene, qdict, folder, model, output, shard=match.parse_shard(shard),
-                         overwrite=overwrite)
+                         overwrite=overwrite, viz_dir=viz)
     final = paths.get("refined", paths["poses"])
     res, first = pnp.read_results(final), pnp.read_results(paths["poses"])
     summary = {"poses_txt": str(paths["poses_txt"]), "artifacts": {k: str(v) for k, v in paths.items()},

@@ -86,6 +86,8 @@ def refine_cmd(
     matcher: str = typer.Option("sift", help="2D-2D matcher between query and render."),
     max_error: float = typer.Option(4.0, help="PnP inlier threshold in original-image pixels."),
     min_inliers: int = typer.Option(20, help="An iteration with fewer inliers keeps the previous pose."),
+    viz: Optional[Path] = typer.Option(None, "--viz", help="Write per query: matches coloured by reprojection "
+                                                           "error, and query | input-pose render | refined render."),
     overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
     """GS-CPR: render the 3DGS at each pose, match the query to the render, lift with depth, PnP again."""
@@ -95,7 +97,8 @@ def refine_cmd(
 
     cfg = refine.RefineConfig(iterations=iterations, matcher=matcher, max_error=max_error, min_inliers=min_inliers)
     with progress_bar("refining poses", enabled=not quiet) as update:
-        path = refine.run(cfg, poses, scene, images, output, queries, poses_txt, overwrite=overwrite, progress=update)
+        path = refine.run(cfg, poses, scene, images, output, queries, poses_txt, overwrite=overwrite, progress=update,
+                          viz_dir=viz)
     s = pnp.summary(path)
     if not quiet:
         err.print(kv_table(f"refined poses {path}", {"queries": s["num_queries"], "with a pose": s["num_localized"],

@@ -25,7 +25,7 @@ class LocalizeConfig:
 
 def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path,
         out_dir: str | Path, shard: tuple[int, int] | None = None, overwrite: bool = False,
-        progress: Callable[[str, int, int], None] | None = None) -> dict[str, Path]:
+        progress: Callable[[str, int, int], None] | None = None, viz_dir: str | Path | None = None) -> dict[str, Path]:
     from . import encode_scene, match, pnp, prep_gs, refine
     from .gaussians import resolve_scene_path
     from .nets.weights import checkpoint_paths
@@ -55,7 +55,7 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
         p["refined"] = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations,
                                                       max_error=cfg.refine_max_error), p["poses"], src, images,
                                   out / f"refined{sfx}.h5", poses_txt=final, overwrite=overwrite,
-                                  progress=step("refining"))
+                                  progress=step("refining"), viz_dir=viz_dir)
     else:
         pnp.write_poses_txt(p["poses"], final)
     p["poses_txt"] = final

@@ -62,6 +62,7 @@ def refine_query(g, rgb_HW3: np.ndarray, camera, pose_34: np.ndarray, cfg: Refin
     pose = np.asarray(pose_34, np.float64)[:3]
     record = {"iter_cam_from_world": [], "iter_num_matches": [], "iter_num_inliers": [], "iter_accepted": []}
     last = PoseResult(True, "", 0, 0, pose, np.zeros(0, bool))
+    matches = (np.zeros((0, 2)), np.zeros((0, 3)))
     for _ in range(cfg.iterations):
         view = render(g, camera, pose, background=cfg.background)
         rendered = (np.clip(view.rgb_HW3, 0, 1) * 255 + 0.5).astype(np.uint8)
@@ -71,16 +72,35 @@ def refine_query(g, rgb_HW3: np.ndarray, camera, pose_34: np.ndarray, cfg: Refin
         accepted = r.success
         if accepted:
             pose, last = r.cam_from_world, r
+            matches = (kq[ok], X)
         record["iter_cam_from_world"].append(pose.copy())
         record["iter_num_matches"].append(int(ok.sum()))
         record["iter_num_inliers"].append(r.num_inliers)
         record["iter_accepted"].append(accepted)
-    return {"pose": pose, "last": last, "record": record}
+    return {"pose": pose, "last": last, "record": record, "matches": matches}
+
+
+def write_viz(viz_dir: Path, name: str, g, rgb_HW3: np.ndarray, camera, pose0_34, out: dict, background) -> None:
+    """``DIR/<name stem>_matches.png`` (the last accepted iteration's matches coloured by reprojection error under
+    the final pose) and ``DIR/<name>_strip.png`` (query | render at the input pose | render at the refined pose)."""
+    from .raster import render
+    from .viz import labelled_strip, match_overlay, write_png
+
+    def rendered(pose):
+        return (np.clip(render(g, camera, pose, background=background).rgb_HW3, 0, 1)[:, :, ::-1] * 255 + 0.5
+                ).astype(np.uint8)
+
+    stem = (viz_dir / name).with_suffix("")  # test/000.png -> DIR/test/000_matches.png, _strip.png
+    kp, X = out["matches"]
+    write_png(stem.with_name(stem.name + "_matches.png"), match_overlay(rgb_HW3, kp, X, camera, out["pose"]))
+    strip = labelled_strip([np.ascontiguousarray(rgb_HW3[:, :, ::-1]), rendered(pose0_34), rendered(out["pose"])],
+                           ["query", "render at the input pose", "render at the refined pose"])
+    write_png(stem.with_name(stem.name + "_strip.png"), strip)
 
 
 def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str | Path, output: str | Path,
         queries: str | Path | None = None, poses_txt: str | Path | None = None, overwrite: bool = False,
-        progress: Callable[[int, int], None] | None = None) -> Path:
+        progress: Callable[[int, int], None] | None = None, viz_dir: str | Path | None = None) -> Path:
     """Refine every query of ``poses`` (poses.h5, or hloc text with ``queries``) against the full 3DGS."""
     import h5py
 
@@ -129,7 +149,11 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                            {**attrs, "reason": f"no initial pose ({reason})" if reason else "no initial pose"})
             else:
                 cam = parse_camera(cams[name])
-                out = refine_query(g, read_rgb(images / name), cam, pose0, config, matcher)
+                rgb = read_rgb(images / name)
+                out = refine_query(g, rgb, cam, pose0, config, matcher)
+                if viz_dir is not None:
+                    write_viz(Path(viz_dir), name, g, rgb, cam, np.asarray(pose0, np.float64)[:3], out,
+                              config.background)
                 last, rec = out["last"], out["record"]
                 ds = {"success": np.bool_(True), "cam_from_world": out["pose"],
                       "initial_cam_from_world": np.asarray(pose0, np.float64)[:3],

@@ -50,3 +50,52 @@ def error_cdf_plot(metrics: dict, path: str | Path, t_max_cm: float = 50.0, r_ma
         ok, buf = cv2.imencode(".png", img)
         tmp.write_bytes(buf.tobytes())
     return path
+
+
+def _reproj_colours(err_px: np.ndarray) -> np.ndarray:
+    """BGR per match: green below 2 px, yellow below 8 px, red beyond (or behind the camera)."""
+    c = np.tile(np.array([[0, 0, 255]], np.uint8), (len(err_px), 1))
+    c[err_px < 8] = (0, 220, 255)
+    c[err_px < 2] = (0, 200, 0)
+    return c
+
+
+def match_overlay(rgb_HW3: np.ndarray, kp_M2: np.ndarray, X_M3: np.ndarray, camera, pose_34: np.ndarray) -> np.ndarray:
+    """The query (BGR) with its matches as dots coloured by reprojection error under ``pose_34``."""
+    import cv2
+
+    img = np.ascontiguousarray(rgb_HW3[:, :, ::-1])
+    if len(kp_M2):
+        Xc = X_M3 @ pose_34[:, :3].T + pose_34[:, 3]
+        err = np.full(len(kp_M2), np.inf)
+        front = Xc[:, 2] > 1e-6
+        if front.any():
+            err[front] = np.linalg.norm(camera.img_from_cam(Xc[front]) - kp_M2[front], axis=1)
+        for (u, v), col in zip(kp_M2 - 0.5, _reproj_colours(err)):  # back to OpenCV's integer pixel centres
+            cv2.circle(img, (int(round(u)), int(round(v))), 2, tuple(int(x) for x in col), -1, cv2.LINE_AA)
+    return img
+
+
+def labelled_strip(images_bgr: list[np.ndarray], labels: list[str]) -> np.ndarray:
+    """Images side by side (resized to the first one's height), each with a label."""
+    import cv2
+
+    h = images_bgr[0].shape[0]
+    tiles = []
+    for im, label in zip(images_bgr, labels):
+        im = cv2.resize(im, (int(round(im.shape[1] * h / im.shape[0])), h)) if im.shape[0] != h else im.copy()
+        cv2.putText(im, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(im, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(im)
+    return np.concatenate(tiles, 1)
+
+
+def write_png(path: str | Path, bgr: np.ndarray) -> Path:
+    import cv2
+
+    from .artifacts import atomic_path
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(cv2.imencode(".png", bgr)[1].tobytes())
+    return path

@@ -69,8 +69,16 @@ def test_refine_cli_keeps_failed_inputs_failed(small_room, tmp_path):
     r = runner.invoke(app, ["refine", str(tmp_path / "p.txt"), "--scene", str(small_room / "scene.ply"),
                             "--images", str(small_room / "images"), "--queries",
                             str(small_room / "queries_with_intrinsics.txt"), "-o", str(tmp_path / "r.h5"),
-                            "--iterations", "1", "--json", "-q"])
+                            "--iterations", "1", "--viz", str(tmp_path / "viz"), "--json", "-q"])
     assert r.exit_code == 0, r.output
+    import cv2
+
+    stem = tmp_path / "viz" / sorted(gt)[0].replace(".png", "")
+    strip, overlay = cv2.imread(f"{stem}_strip.png"), cv2.imread(f"{stem}_matches.png")
+    assert strip.shape == (240, 3 * 320, 3) and overlay.shape == (240, 320, 3)
+    query = cv2.imread(str(small_room / "images" / sorted(gt)[0]))
+    dots = (overlay == (0, 200, 0)).all(2) & ~(query == (0, 200, 0)).all(2)
+    assert dots.sum() > 20  # green dots drawn: matches that reproject within 2 px of the refined pose
     with h5py.File(tmp_path / "r.h5") as f:
         names = sorted(gt)
         assert bool(f[names[0]]["success"][()]) and "cam_from_world" in f[names[0]]
