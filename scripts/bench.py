@@ -260,6 +260,22 @@ def _bench_match(args) -> str:
     return bench_match(args)
 
 
+@case("pnp")
+def _bench_pnp(args) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_pose import bench_pnp
+
+    return bench_pnp(args)
+
+
+@case("refine")
+def _bench_refine(args) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_pose import bench_refine
+
+    return bench_refine(args)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("case", choices=sorted(CASES) + ["all"])

@@ -1,0 +1,96 @@
+"""Benchmark cases ``pnp`` and ``refine`` (registered by scripts/bench.py).
+
+pnp: 2,000 matches (30% outliers, 1 px noise) of a room-sized scene, our LO-RANSAC + refinement (pycolmap)
+against ``cv2.solvePnPRansac`` (+ ``cv2.solvePnPRefineLM`` on its inliers) on the same matches.
+refine: one GS-CPR iteration (render 640x480, SIFT both images, lift, PnP) on a 300K-Gaussian synth room.
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _problem(seed: int, n: int = 2000):
+    from stages.geometry import parse_camera, rigid_from_wxyz_t
+
+    rng = np.random.default_rng(seed)
+    cam = parse_camera("PINHOLE 640 480 525 525 320 240")
+    gt = rigid_from_wxyz_t(rng.normal(size=4), rng.normal(size=3))
+    uv = rng.uniform([0, 0], [640, 480], (n, 2))
+    Xc = np.c_[cam.cam_from_img(uv), np.ones(n)] * rng.uniform(1, 4, (n, 1))
+    M = gt.matrix()
+    X = (Xc - M[:, 3]) @ M[:, :3]
+    uv = uv + rng.normal(0, 1.0, uv.shape)
+    n_out = int(0.3 * n)
+    uv[:n_out] = rng.uniform([0, 0], [640, 480], (n_out, 2))
+    return cam, M, uv, X
+
+
+def bench_pnp(args) -> str:
+    import cv2
+
+    from stages.evaluate import pose_errors
+    from stages.pnp import PnPConfig, solve
+
+    rows = []
+    ours_t, cv_t, ours_e, cv_e = [], [], [], []
+    for seed in range(args.repeat * 3):
+        cam, M, uv, X = _problem(seed)
+        t = time.perf_counter()
+        r = solve(uv, X, cam, PnPConfig())
+        ours_t.append(time.perf_counter() - t)
+        ours_e.append(pose_errors(r.cam_from_world, M))
+        K = cam.calibration_matrix()
+        pts = (uv - 0.5).astype(np.float64)  # OpenCV: pixel centres at integers
+        t = time.perf_counter()
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, pts, K, None, iterationsCount=10000, reprojectionError=8.0,
+                                                 confidence=0.99999, flags=cv2.SOLVEPNP_EPNP)
+        if ok and inl is not None:
+            rvec, tvec = cv2.solvePnPRefineLM(X[inl[:, 0]], pts[inl[:, 0]], K, None, rvec, tvec)
+        cv_t.append(time.perf_counter() - t)
+        R = cv2.Rodrigues(rvec)[0]
+        cv_e.append(pose_errors(np.c_[R, tvec.ravel()], M) if ok else (np.inf, np.inf))
+    for label, ts, es in (("gsvisloc pnp (pycolmap LO-RANSAC + refinement)", ours_t, ours_e),
+                          ("cv2.solvePnPRansac (EPnP) + solvePnPRefineLM", cv_t, cv_e)):
+        e = np.array(es)
+        rows.append(f"| {label} | {1000 * np.median(ts):.1f} ms | {100 * np.median(e[:, 0]):.3f} cm | "
+                    f"{np.median(e[:, 1]):.4f}° | {100 * e[:, 0].max():.3f} cm |")
+    return "\n".join([f"### pnp: 2,000 matches, 30% outliers, 1 px noise, points 1-4 m away ({len(ours_t)} problems)",
+                      "", "| solver | median time | median position error | median rotation error | worst position |",
+                      "|---|---|---|---|---|", *rows])
+
+
+def bench_refine(args) -> str:
+    from stages import synth
+    from stages.gaussians import load_gaussians
+    from stages.geometry import read_poses, read_queries
+    from stages.images import read_rgb
+    from stages.matchers import get_matcher
+    from stages.refine import RefineConfig, refine_query
+
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "room"
+        synth.run(synth.preset("default", num_gaussians=300_000, num_train=1, num_test=4), out)
+        g = load_gaussians(out / "scene.ply")
+        gt = read_poses(out / "gt_test.txt")
+        cams = read_queries(out / "queries_with_intrinsics.txt")
+        matcher = get_matcher("sift")
+        cfg = RefineConfig(iterations=1)
+        times = []
+        for i, (name, r) in enumerate(gt.items()):
+            M = np.asarray(r.matrix())
+            M[:, 3] += [0.03, -0.02, 0.02]  # a few cm off
+            rgb = read_rgb(out / "images" / name)
+            refine_query(g, rgb, cams[name], M, cfg, matcher)  # warm-up (numba, SIFT)
+            t = time.perf_counter()
+            refine_query(g, rgb, cams[name], M, cfg, matcher)
+            times.append(time.perf_counter() - t)
+        n = len(g)
+    t = float(np.median(times))
+    return "\n".join([f"### refine: one GS-CPR iteration, 640x480, {n:,} Gaussians (synth room)", "",
+                      "| measure | value | target | holds |", "|---|---|---|---|",
+                      f"| render + SIFT on both images + lift + PnP (median of {len(times)} views) | {t:.2f} s | "
+                      f"<= 1.5 s | {'yes' if t <= 1.5 else 'NO'} |"])
