@@ -21,6 +21,7 @@ def localize_cmd(
     model: Path = typer.Option(..., "--model", "-m", help="Model checkpoint (NAME.safetensors + NAME.json)."),
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (every stage's artifact, poses.txt)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations (0: PnP poses only)."),
+    threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
     shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
     gt: Optional[Path] = typer.Option(None, "--gt", help="Ground truth to evaluate against (COLMAP, hloc, "
                                                          "transforms.json)."),
@@ -49,7 +50,7 @@ def localize_cmd(
         if images is None:
             raise InputError("--queries needs --images DIR")
         qdict, folder = read_queries(queries), images
-    cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, device=device)
+    cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, device=device)
     paths = localize.run(cfg, scene, qdict, folder, model, output, shard=match.parse_shard(shard),
                          overwrite=overwrite, viz_dir=viz)
     final = paths.get("refined", paths["poses"])

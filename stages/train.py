@@ -37,7 +37,7 @@ class TrainConfig:
     max_fine: int = 256          # ground-truth pairs given to the fine level per view
     colour_jitter: float = 0.2
     val_views: int = 10          # validation views per scene (evenly spaced among the test views)
-    val_thresholds: tuple[float, ...] = (0.05, 0.2)
+    val_thresholds: tuple[float, ...] = (0.0, 0.05, 0.2)  # 0: every mutual nearest neighbour
     rel_tol: float = 0.05        # occlusion test: |z - rendered depth| <= max(rel_tol * depth, abs_tol)
     abs_tol_voxels: float = 1.0  # abs_tol in units of the encoder's last voxel size
     checkpoint_every: int = 50
@@ -55,7 +55,7 @@ class TrainConfig:
     @classmethod
     def from_json(cls, d: dict) -> "TrainConfig":
         d = dict(d)
-        d["val_thresholds"] = tuple(d.get("val_thresholds", (0.05, 0.2)))
+        d["val_thresholds"] = tuple(d.get("val_thresholds", (0.0, 0.05, 0.2)))
         return cls(**d)
 
 
@@ -83,6 +83,14 @@ def init_distributed(device: str) -> tuple[int, int]:
     else:
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // dist.get_world_size()))
     return _dist_info()
+
+
+def _trajectory(cfg: TrainConfig) -> dict:
+    """The settings that decide which steps a run takes (a resumed run may extend epochs or change validation)."""
+    d = cfg.to_json()
+    for k in ("epochs", "val_views", "val_thresholds", "checkpoint_every"):
+        d.pop(k)
+    return d
 
 
 def _rng(*keys: int) -> np.random.Generator:
@@ -337,7 +345,7 @@ class Trainer:
             return False
         meta = json.loads(path.with_suffix(".json").read_text())["train"]
         saved_model = json.loads(path.with_suffix(".json").read_text())["model"]
-        if TrainConfig.from_json(meta["config"]) != self.cfg or saved_model != self.mcfg.to_json() and \
+        if _trajectory(TrainConfig.from_json(meta["config"])) != _trajectory(self.cfg) or \
                 ModelConfig.from_json(saved_model) != self.mcfg:
             raise InputError("the run folder was made with other training settings; use another -o or the same "
                              "flags", self.run_dir)
