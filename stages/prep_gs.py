@@ -50,10 +50,7 @@ class PrepConfig:
 
 def _scan_ply(table: VertexTable, cfg: PrepConfig, progress) -> tuple[np.ndarray, np.ndarray]:
     """One pass over the body: (finite mask (N,), activated opacity (N,))."""
-    lay = table.layout
-    used = lay.used
-    op_col = used.index("opacity")
-    s0 = used.index("scale_0")  # scale_0..2 are adjacent in the INRIA layout (layout.used order)
+    op_col = table.layout.used.index("opacity")
     finite = np.empty(table.count, bool)
     opacity = np.empty(table.count, np.float32)
     for start in range(0, table.count, cfg.chunk_rows):
@@ -62,16 +59,25 @@ def _scan_ply(table: VertexTable, cfg: PrepConfig, progress) -> tuple[np.ndarray
         # a row sum is finite iff every entry is (inf, nan, inf - inf propagate); one gemv instead of an
         # isfinite pass: 8x faster. Only sums of entries near 1e38 could overflow: those rows are broken anyway.
         row_sum = block @ np.ones(block.shape[1], np.float32)  # (n,)
-        finite[start:stop] = np.isfinite(row_sum) & (block[:, s0:s0 + 3] <= MAX_LOG_SCALE).all(axis=1)
+        finite[start:stop] = np.isfinite(row_sum)
         opacity[start:stop] = sigmoid(block[:, op_col])
         if progress:
             progress(stop, table.count)
     return finite, opacity
 
 
-def _select(finite: np.ndarray, opacity: np.ndarray, cfg: PrepConfig, path: Path) -> tuple[np.ndarray, dict]:
+def _select(finite: np.ndarray, opacity: np.ndarray, cfg: PrepConfig, path: Path,
+            log_scales: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
+    """Rows to keep and the counts. ``log_scales(rows) -> (len(rows), 3)``: Gaussians whose log-scale would
+    overflow (> MAX_LOG_SCALE) are dropped with the non-finite ones; only opaque candidates are checked (the
+    others are filtered out anyway), which saves a pass over the file."""
     n = len(finite)
     opaque = finite & (opacity >= cfg.min_opacity)
+    if log_scales is not None:
+        cand = np.flatnonzero(opaque)
+        bad = cand[(log_scales(cand) > MAX_LOG_SCALE).any(axis=1)]
+        finite[bad] = False
+        opaque[bad] = False
     rows = np.flatnonzero(opaque)
     if len(rows) == 0:
         why = "the file holds no Gaussians" if n == 0 else (
@@ -100,7 +106,8 @@ def prepare(config: PrepConfig, scene: str | Path, progress: Callable[[int, int]
         return g.subset(rows), counts, path
     table = VertexTable(path)
     finite, opacity = _scan_ply(table, config, progress)
-    rows, counts = _select(finite, opacity, config, path)
+    s0 = table.layout.used.index("scale_0")  # scale_0..2 are adjacent in layout.used
+    rows, counts = _select(finite, opacity, config, path, lambda r: table.block(r)[:, s0:s0 + 3])
     g = table.gaussians(table.block(rows), rows)
     if g.notes:
         counts["notes"] = g.notes

@@ -147,6 +147,7 @@ class Trainer:
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         self.best = -1.0
+        self.train_seconds = 0.0  # training wall time over every run of this folder (validation included)
 
     def _load(self, data):
         from .gaussians import load_gaussians
@@ -331,7 +332,8 @@ class Trainer:
         groups = [{k: v for k, v in g.items() if k != "params"} | {"params": g["params"]} for g in st["param_groups"]]
         return save_model(self.model, self.run_dir / f"{tag}.safetensors", extra={
             "train": {"config": self.cfg.to_json(), "epoch": self.epoch, "step_in_epoch": self.step_in_epoch,
-                      "global_step": self.global_step, "best": self.best, "param_groups": groups}})
+                      "global_step": self.global_step, "best": self.best, "train_seconds": self.train_seconds,
+                      "param_groups": groups}})
 
     def resume(self, tag: str = "last") -> bool:
         import torch
@@ -359,6 +361,7 @@ class Trainer:
         self.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
         self.epoch, self.step_in_epoch = meta["epoch"], meta["step_in_epoch"]
         self.global_step, self.best = meta["global_step"], meta["best"]
+        self.train_seconds = float(meta.get("train_seconds", 0.0))
         torch.manual_seed(self.cfg.seed + self.global_step)
         return True
 
@@ -374,6 +377,7 @@ class Trainer:
     def fit(self, max_minutes: float | None = None, on_step: Callable[[dict], None] | None = None) -> dict:
         """Train until ``epochs`` are done or ``max_minutes`` pass (then checkpoint and return)."""
         t0 = time.monotonic()
+        seconds0 = self.train_seconds
         last = {}
         while self.epoch < self.cfg.epochs:
             while self.step_in_epoch < self.steps_per_epoch:
@@ -381,8 +385,9 @@ class Trainer:
                 rec = self.train_step(self.epoch, self.step_in_epoch)
                 self.step_in_epoch += 1
                 self.global_step += 1
+                self.train_seconds = seconds0 + time.monotonic() - t0
                 rec.update(epoch=self.epoch, step=self.global_step, seconds=round(time.monotonic() - ts, 3),
-                           minutes=round((time.monotonic() - t0) / 60, 3))
+                           minutes=round((time.monotonic() - t0) / 60, 3), total_minutes=round(self.train_seconds / 60, 3))
                 self._log_jsonl(rec)
                 last = rec
                 if on_step:
@@ -397,7 +402,9 @@ class Trainer:
                 import torch.distributed as dist
 
                 dist.barrier()
-            self._log_jsonl({"epoch": self.epoch, "step": self.global_step, "val": val})
+            self.train_seconds = seconds0 + time.monotonic() - t0
+            self._log_jsonl({"epoch": self.epoch, "step": self.global_step, "total_minutes": round(self.train_seconds / 60, 3),
+                             "val": val})
             if self.rank == 0:
                 self.log(f"epoch {self.epoch}: " + ", ".join(
                     f"θ={k[2:]}: {v['median_t_cm']:.1f} cm/{v['median_r_deg']:.1f}°, {100 * v['recall_5cm_5deg']:.0f}% "
