@@ -2,7 +2,8 @@
 
 Steps (counts of each are stored and reported):
   1. read the INRIA PLY (fast memmap path for binary little-endian) or a .splat file;
-  2. drop Gaussians with a non-finite parameter or a log-scale that overflows (> 80);
+  2. drop Gaussians with a non-finite parameter or that are degenerate: a log-scale outside [-80, 80] (a zero
+     or overflowing scale) or a zero quaternion (no rotation; the INRIA rasterizer would divide by zero);
   3. keep those whose activated opacity is >= ``min_opacity`` (paper: 0.9);
   4. draw a seeded uniform subsample of at most ``max_gaussians`` (paper: 100K), kept in file order;
   5. write activated parameters, SH (N, K, 3) and source row indices.
@@ -21,9 +22,8 @@ import numpy as np
 from .artifacts import file_input, is_up_to_date, open_h5, read_meta, sha256_file, write_h5
 from .errors import InputError
 from .gaussians import Gaussians, VertexTable, read_splat, resolve_scene_path
-from .gaussians.model import sigmoid
+from .gaussians.model import MAX_LOG_SCALE, degenerate_raw, sigmoid  # noqa: F401  (MAX_LOG_SCALE: API)
 
-MAX_LOG_SCALE = 80.0  # exp(80) ~ 5.5e34: anything larger is a broken Gaussian
 HIST_BINS = 10
 
 
@@ -66,16 +66,24 @@ def _scan_ply(table: VertexTable, cfg: PrepConfig, progress) -> tuple[np.ndarray
     return finite, opacity
 
 
+def _splat_degenerate(g: Gaussians, rows: np.ndarray) -> np.ndarray:
+    """.splat files store linear scales: a zero or negative one is degenerate (its log would be -inf or NaN)."""
+    s = g.scales_N3[rows].astype(np.float64)
+    positive = s > 0
+    log_s = np.where(positive, np.log(np.where(positive, s, 1.0)), np.inf)
+    return degenerate_raw(log_s, g.quats_N4[rows])
+
+
 def _select(finite: np.ndarray, opacity: np.ndarray, cfg: PrepConfig, path: Path,
-            log_scales: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
-    """Rows to keep and the counts. ``log_scales(rows) -> (len(rows), 3)``: Gaussians whose log-scale would
-    overflow (> MAX_LOG_SCALE) are dropped with the non-finite ones; only opaque candidates are checked (the
-    others are filtered out anyway), which saves a pass over the file."""
+            degenerate: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
+    """Rows to keep and the counts. ``degenerate(rows) -> (len(rows),) bool``: degenerate Gaussians are dropped
+    with the non-finite ones (and counted with them); only opaque candidates are checked (the others are
+    filtered out anyway), which saves a pass over the file."""
     n = len(finite)
     opaque = finite & (opacity >= cfg.min_opacity)
-    if log_scales is not None:
+    if degenerate is not None:
         cand = np.flatnonzero(opaque)
-        bad = cand[(log_scales(cand) > MAX_LOG_SCALE).any(axis=1)]
+        bad = cand[degenerate(cand)]
         finite[bad] = False
         opaque[bad] = False
     rows = np.flatnonzero(opaque)
@@ -102,12 +110,18 @@ def prepare(config: PrepConfig, scene: str | Path, progress: Callable[[int, int]
     if path.suffix.lower() == ".splat":
         g = read_splat(path)
         raw_ok = np.isfinite(g.means_N3).all(1) & np.isfinite(g.scales_N3).all(1)
-        rows, counts = _select(raw_ok, g.opacities_N, config, path)
+        rows, counts = _select(raw_ok, g.opacities_N, config, path, lambda r: _splat_degenerate(g, r))
         return g.subset(rows), counts, path
     table = VertexTable(path)
     finite, opacity = _scan_ply(table, config, progress)
-    s0 = table.layout.used.index("scale_0")  # scale_0..2 are adjacent in layout.used
-    rows, counts = _select(finite, opacity, config, path, lambda r: table.block(r)[:, s0:s0 + 3])
+    s0 = table.layout.used.index("scale_0")  # scale_0..2 and rot_0..3 are adjacent in layout.used
+    r0 = table.layout.used.index("rot_0")
+
+    def degenerate(rows: np.ndarray) -> np.ndarray:
+        block = table.block(rows)
+        return degenerate_raw(block[:, s0:s0 + 3], block[:, r0:r0 + 4])
+
+    rows, counts = _select(finite, opacity, config, path, degenerate)
     g = table.gaussians(table.block(rows), rows)
     if g.notes:
         counts["notes"] = g.notes

@@ -33,8 +33,33 @@ def resolve_scene_path(path: str | Path) -> Path:
 
 
 def load_gaussians(path: str | Path) -> Gaussians:
-    """All Gaussians of a .ply, .splat or INRIA output folder."""
+    """The Gaussians of a .ply, .splat or INRIA output folder that can be rendered: rows with a non-finite
+    value or a degenerate scale or rotation (see :func:`.model.degenerate_raw`) are left out, with a note,
+    since the rasterizer would turn them into NaN pixels or out-of-range tile indices."""
+    import numpy as np
+
+    from .model import degenerate_raw
+
     path = resolve_scene_path(path)
     if path.suffix.lower() == ".splat":
-        return read_splat(path)
-    return read_ply(path)
+        g = read_splat(path)
+        with np.errstate(invalid="ignore"):
+            ok = (np.isfinite(g.means_N3).all(1) & np.isfinite(g.scales_N3).all(1) & (g.scales_N3 > 0).all(1)
+                  & np.isfinite(g.opacities_N))
+    else:
+        table = VertexTable(path)
+        block = table.block(slice(None))  # (N, U) raw values
+        used = table.layout.used
+        s0, r0 = used.index("scale_0"), used.index("rot_0")
+        ok = np.isfinite(block).all(1) & ~degenerate_raw(block[:, s0:s0 + 3], block[:, r0:r0 + 4])
+        if ok.all():
+            return table.gaussians(block, np.arange(table.count, dtype=np.int64))
+        rows = np.flatnonzero(ok)
+        g = table.gaussians(block[rows], rows)
+        g.notes.append(f"left out {int((~ok).sum()):,} non-finite or degenerate Gaussians")
+        return g
+    if ok.all():
+        return g
+    out = g.subset(ok)
+    out.notes.append(f"left out {int((~ok).sum()):,} non-finite or degenerate Gaussians")
+    return out

@@ -87,6 +87,17 @@ class Gaussians:
         )
 
 
+MAX_LOG_SCALE = 80.0  # exp(+-80) ~ 5.5e34 / 1.8e-35: anything beyond is a broken (infinite or zero) scale
+MIN_QUAT_NORM = 1e-12   # a smaller raw quaternion has no direction
+
+
+def degenerate_raw(log_scales_N3: np.ndarray, quats_raw_N4: np.ndarray) -> np.ndarray:
+    """(N,) bool: a log-scale outside [-MAX_LOG_SCALE, MAX_LOG_SCALE] or a (near) zero quaternion."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        bad_scale = (np.abs(log_scales_N3) > MAX_LOG_SCALE).any(axis=1)
+        return bad_scale | (np.linalg.norm(np.asarray(quats_raw_N4, np.float64), axis=1) < MIN_QUAT_NORM)
+
+
 def sigmoid(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float32)
     with np.errstate(over="ignore"):  # exp(-x) = inf for x < -88 gives 0, as it should
@@ -109,7 +120,9 @@ def normalize_quats(q_N4: np.ndarray) -> np.ndarray:
 
 def activate(opacity_logit_N, log_scales_N3, quats_raw_N4):
     """Raw PLY values -> (opacity in [0,1], linear scale, unit wxyz quaternion)."""
-    return sigmoid(opacity_logit_N), np.exp(np.asarray(log_scales_N3, np.float32)), normalize_quats(quats_raw_N4)
+    with np.errstate(over="ignore"):  # an overflowing log-scale becomes inf: readers drop such rows
+        scales = np.exp(np.asarray(log_scales_N3, np.float32))
+    return sigmoid(opacity_logit_N), scales, normalize_quats(quats_raw_N4)
 
 
 def deactivate(opacities_N, scales_N3, quats_N4):

@@ -94,6 +94,9 @@ def read_header(path: str | Path) -> PlyHeader:
                 elements[-1].properties.append((words[2], PLY_TYPES[words[1]]))
             else:
                 raise InputError(f"bad PLY property line {raw!r}", path)
+            if [n for n, _ in elements[-1].properties].count(elements[-1].properties[-1][0]) > 1:
+                raise InputError(f"property {elements[-1].properties[-1][0]!r} occurs twice in element "
+                                 f"{elements[-1].name!r}", path)
         else:
             raise InputError(f"unexpected PLY header line {raw!r}", path)
     if fmt is None:
@@ -190,8 +193,27 @@ class VertexTable:
             return np.zeros(0, dtype)
         return np.memmap(path, dtype=dtype, mode="r", offset=h.header_size, shape=(self.count,))
 
+    def _check_counts(self) -> None:
+        """Refuse element counts that the file cannot hold before plyfile allocates them: an absurd count in
+        an ASCII or big-endian header would otherwise be a MemoryError (or minutes of work)."""
+        h, size = self.header, self.path.stat().st_size
+        body = size - h.header_size
+        least = 0  # bytes the declared rows need at the very least
+        for el in h.elements:
+            if h.format == "ascii":  # a value is one character and a separator
+                per_row = 2 * max(len(el.properties), 1)
+            else:
+                per_row = sum(1 if t == "list" else np.dtype(t).itemsize for _, t in el.properties)
+            least += el.count * per_row
+        if least > body:
+            counts = ", ".join(f"{e.name} {e.count:,}" for e in h.elements)
+            raise InputError(f"element counts ({counts}) are impossible for a file of {size:,} bytes "
+                             f"({body:,} after the header)", self.path)
+
     def _plyfile(self) -> np.ndarray:
         import plyfile
+
+        self._check_counts()
 
         try:
             data = plyfile.PlyData.read(str(self.path))
@@ -255,7 +277,8 @@ def _raw_columns(g: Gaussians, with_normals: bool) -> tuple[list[str], np.ndarra
     names = (["x", "y", "z"] + (NORMALS if with_normals else []) + ["f_dc_0", "f_dc_1", "f_dc_2"]
              + [f"f_rest_{i}" for i in range(3 * (k - 1))] + ["opacity", "scale_0", "scale_1", "scale_2",
                                                                "rot_0", "rot_1", "rot_2", "rot_3"])
-    return names, np.concatenate([np.asarray(p, np.float32).reshape(n, -1) for p in parts], axis=1)
+    # every part is (n, width) already; no reshape(n, -1), which fails for n = 0 (an empty scene)
+    return names, np.concatenate([np.asarray(p, np.float32) for p in parts], axis=1)
 
 
 def write_ply(path: str | Path, g: Gaussians, fmt: str = "binary_little_endian", with_normals: bool = True) -> Path:
