@@ -4,6 +4,9 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, fields, replace
 
+SCENE_ENCODERS = ("kpconv", "linear")
+ABLATION_DEFAULTS = {"scene_encoder": "kpconv", "align": True, "fine_level": True}  # the full model
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -30,8 +33,14 @@ class ModelConfig:
     threshold: float = 0.3   # theta_c
     window: int = 5          # fine window w
     fine_heads: int = 4
+    # ablations (paper Table 5); the defaults are the full model
+    scene_encoder: str = "kpconv"  # kpconv | linear: one nn.Linear(57, C_c) on sampled Gaussians, no KPConv
+    align: bool = True       # False: no positional encodings, no attention; dual-softmax on the encoder outputs
+    fine_level: bool = True  # False: coarse only, no fine heads; a match's 2D point is its cell's centre
 
     def __post_init__(self):
+        if self.scene_encoder not in SCENE_ENCODERS:
+            raise ValueError(f"scene_encoder {self.scene_encoder!r}: expected one of {', '.join(SCENE_ENCODERS)}")
         if self.attn_backend not in ("full", "linear"):
             raise ValueError(f"attn_backend {self.attn_backend!r}: expected 'full' or 'linear'")
         if self.image_width % 8 or self.image_height % 8:
@@ -40,7 +49,14 @@ class ModelConfig:
             raise ValueError("feature dims must be divisible by the number of heads")
 
     def to_json(self) -> dict:
-        return asdict(self)
+        """Every field, except ablation switches left at the full model's value: a full model's JSON (and so
+        the config recorded in its artifacts, which a rerun compares) is the same as before the switches
+        existed. ``from_json`` fills the defaults back in."""
+        d = asdict(self)
+        for k, v in ABLATION_DEFAULTS.items():
+            if d[k] == v:
+                del d[k]
+        return d
 
     @classmethod
     def from_json(cls, data: dict) -> "ModelConfig":

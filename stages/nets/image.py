@@ -45,26 +45,33 @@ class ImageEncoder(nn.Module):
 
     Coarse: the stride-8 ConvFormer stage projected to C_c. Fine: FPN-style top-down path
     (1/8 -> 1/4, fused with the stride-4 stage, -> 1/2, fused with a stride-2 convolutional stem).
+    ``fine=False`` (the coarse-only ablation) builds no fine path and returns None for the fine map.
     """
 
-    def __init__(self, backbone: str, coarse_dim: int, fine_dim: int, weights: str | Path | None = None):
+    def __init__(self, backbone: str, coarse_dim: int, fine_dim: int, weights: str | Path | None = None,
+                 fine: bool = True):
         super().__init__()
         self.backbone = create_backbone(backbone, weights)
         c4, c8 = self.backbone.feature_info.channels()
-        self.stem2 = nn.Sequential(conv_bn_relu(3, fine_dim // 2, 2), conv_bn_relu(fine_dim // 2, fine_dim // 2))
+        self.stem2: nn.Sequential | None = None
+        if fine:  # (created first: the seeded initialisation of the full model depends on the order)
+            self.stem2 = nn.Sequential(conv_bn_relu(3, fine_dim // 2, 2), conv_bn_relu(fine_dim // 2, fine_dim // 2))
         self.coarse = nn.Conv2d(c8, coarse_dim, 1)
-        self.lat8 = nn.Conv2d(c8, fine_dim, 1)
-        self.lat4 = nn.Conv2d(c4, fine_dim, 1)
-        self.lat2 = nn.Conv2d(fine_dim // 2, fine_dim, 1)
-        self.smooth4 = conv_bn_relu(fine_dim, fine_dim)
-        self.smooth2 = nn.Sequential(conv_bn_relu(fine_dim, fine_dim), nn.Conv2d(fine_dim, fine_dim, 3, 1, 1))
+        if fine:
+            self.lat8 = nn.Conv2d(c8, fine_dim, 1)
+            self.lat4 = nn.Conv2d(c4, fine_dim, 1)
+            self.lat2 = nn.Conv2d(fine_dim // 2, fine_dim, 1)
+            self.smooth4 = conv_bn_relu(fine_dim, fine_dim)
+            self.smooth2 = nn.Sequential(conv_bn_relu(fine_dim, fine_dim), nn.Conv2d(fine_dim, fine_dim, 3, 1, 1))
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, image_B3HW: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, image_B3HW: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         x = (image_B3HW - self.mean) / self.std
         f4, f8 = self.backbone(x)  # (B, c4, H/4, W/4), (B, c8, H/8, W/8)
         coarse = self.coarse(f8)  # (B, C_c, H/8, W/8)
+        if self.stem2 is None:
+            return coarse, None
         s2 = self.stem2(x)  # (B, C_f/2, H/2, W/2)
         y = self.lat8(f8)
         y = self.smooth4(F.interpolate(y, size=f4.shape[-2:], mode="bilinear", align_corners=False) + self.lat4(f4))

@@ -6,6 +6,15 @@ What each step adds (B images, L = H/8 * W/8 image tokens, S = N_g scene tokens)
   align         (B, L, C_c), (B, S, C_c) + learned PE of normalised xyz -> aligned tokens, same shapes
   coarse        dual-softmax confidence (B, L, S), mutual nearest neighbours >= theta_c -> (b, i, j)
   fine          per match: w x w window self-attention, heatmap -> expected xy (M, 2) and variance (M,)
+
+Ablations (paper Table 5, ``ModelConfig.scene_encoder`` / ``align``); the modules an ablation removes are not
+created, so its checkpoint holds only the weights it uses:
+  scene_encoder="linear"  no KPConv: S Gaussians sampled by :func:`sample_gaussians`, each one's 57 features
+                          through a single nn.Linear(57, C_c); the points Q are those Gaussians' means
+  align=False             no Aligner and no positional encodings: the coarse dual-softmax (with its two
+                          projections) runs on the image encoder's coarse map and F_s as they come
+  fine_level=False        coarse only: no fine heads and no fine (FPN) image path; a match's 2D point is the
+                          centre of its coarse cell, its variance that of a uniform position in the cell
 """
 from __future__ import annotations
 
@@ -24,6 +33,8 @@ from .matching import CoarseMatching, FineMatching
 from .pointops import Pyramid, build_pyramid, voxel_for_count
 
 IN_DIM = 1 + 1 + 48 + 4 + 3  # constant, opacity, SH (degree 3, zero-padded), quaternion, log-scale
+CELL = 8  # coarse stride
+CELL_VARIANCE = 2 * CELL ** 2 / 12.0  # x + y variance of a point uniform in a coarse cell (image pixels^2)
 
 
 def gaussian_features(g: Gaussians, voxel0: float) -> np.ndarray:
@@ -50,12 +61,31 @@ class SceneInput:
     pyramid: Pyramid
     centre_3: np.ndarray   # robust centre of the means (1st/99th percentile box)
     extent: float          # diagonal of that box: the unit of the 3D positional encoding
+    sample_ids: np.ndarray | None = None  # scene_encoder="linear": the sampled Gaussians (rows of stage 0)
 
     def torch(self, device) -> dict:
         T = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
         p = self.pyramid
-        return dict(feats=T(self.features_NF), points=[T(x) for x in p.points], neighbors=[T(x) for x in p.neighbors],
-                    pools=[T(x) for x in p.pools], lengths=[x.tolist() for x in p.lengths], radii=list(p.radii))
+        d = dict(feats=T(self.features_NF), points=[T(x) for x in p.points], neighbors=[T(x) for x in p.neighbors],
+                 pools=[T(x) for x in p.pools], lengths=[x.tolist() for x in p.lengths], radii=list(p.radii))
+        if self.sample_ids is not None:
+            d["sample_ids"] = T(self.sample_ids)
+        return d
+
+
+def sample_gaussians(pyramid: Pyramid) -> np.ndarray:
+    """Rows (ascending, unique) of the Gaussians nearest to each of the pyramid's last-stage points.
+
+    The "no 3D encoder" ablation's N_g points. Taken this way (rather than N_g Gaussians drawn at random) they
+    have the KPConv encoder's count and even spatial spread, so the ablation changes only how a point is
+    described (one Gaussian's own features instead of an encoded neighbourhood), not where the points are; and
+    each is a real Gaussian, mean and features. Two voxel centres rarely share their nearest Gaussian; such
+    duplicates are merged, so S can be a little below the KPConv count.
+    """
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(pyramid.points[0]).query(pyramid.points[-1], k=1)
+    return np.unique(idx)
 
 
 def prepare_scene(g: Gaussians, cfg: ModelConfig, seed: int = 0) -> SceneInput:
@@ -67,33 +97,55 @@ def prepare_scene(g: Gaussians, cfg: ModelConfig, seed: int = 0) -> SceneInput:
     pyr = build_pyramid(g.means_N3, np.array([len(g)]), 3, final_voxel, cfg.conv_radius, list(cfg.max_neighbors))
     lo, hi = np.percentile(g.means_N3, [1, 99], axis=0)
     extent = float(np.linalg.norm(hi - lo)) or 1.0
-    return SceneInput(gaussian_features(g, pyr.voxels[0]), pyr, ((lo + hi) / 2).astype(np.float32), extent)
+    ids = sample_gaussians(pyr) if cfg.scene_encoder == "linear" else None
+    return SceneInput(gaussian_features(g, pyr.voxels[0]), pyr, ((lo + hi) / 2).astype(np.float32), extent, ids)
 
 
 class GSVisLoc(nn.Module):
     def __init__(self, cfg: ModelConfig, backbone_weights=None):
         super().__init__()
         self.cfg = cfg
-        self.image_encoder = ImageEncoder(cfg.backbone, cfg.coarse_dim, cfg.fine_dim, backbone_weights)
-        self.scene_encoder = KPFCNNEncoder(IN_DIM, cfg.kp_dims, cfg.kp_groups)
-        self.scene_proj = nn.Linear(cfg.kp_dims[-1], cfg.coarse_dim)
-        self.point_pe = PointEncoding(cfg.coarse_dim)
-        self.aligner = Aligner(cfg.coarse_dim, cfg.attn_heads, cfg.attn_pairs, cfg.attn_backend)
+        # the full model creates its modules in this order (the seeded initialisation depends on it)
+        self.image_encoder = ImageEncoder(cfg.backbone, cfg.coarse_dim, cfg.fine_dim, backbone_weights,
+                                          fine=cfg.fine_level)
+        self.scene_proj: nn.Linear | None = None
+        self.point_pe: PointEncoding | None = None
+        self.aligner: Aligner | None = None
+        if cfg.scene_encoder == "kpconv":
+            self.scene_encoder = KPFCNNEncoder(IN_DIM, cfg.kp_dims, cfg.kp_groups)
+            self.scene_proj = nn.Linear(cfg.kp_dims[-1], cfg.coarse_dim)
+        else:  # ablation: a single linear layer from a Gaussian's features to C_c
+            self.scene_encoder = nn.Linear(IN_DIM, cfg.coarse_dim)
+        if cfg.align:
+            self.point_pe = PointEncoding(cfg.coarse_dim)
+            self.aligner = Aligner(cfg.coarse_dim, cfg.attn_heads, cfg.attn_pairs, cfg.attn_backend)
         self.coarse = CoarseMatching(cfg.coarse_dim, cfg.temperature, cfg.threshold)
-        self.fine = FineMatching(cfg.coarse_dim, cfg.fine_dim, cfg.window, cfg.fine_heads)
+        self.fine = FineMatching(cfg.coarse_dim, cfg.fine_dim, cfg.window, cfg.fine_heads) if cfg.fine_level else None
 
     def encode_scene(self, scene: SceneInput) -> tuple[torch.Tensor, torch.Tensor]:
         """-> points Q (S, 3), features F_s (S, C_c) of one scene."""
         t = scene.torch(next(self.parameters()).device)
+        if self.cfg.scene_encoder == "linear":
+            if "sample_ids" not in t:
+                raise ValueError("this SceneInput has no sampled Gaussians: prepare it with the model's config")
+            ids = t["sample_ids"]
+            return t["points"][0][ids], self.scene_encoder(t["feats"][ids])
         f = self.scene_encoder(t["feats"], t["points"], t["neighbors"], t["pools"], t["lengths"], t["radii"])
         return t["points"][-1], self.scene_proj(f)
 
     def align(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
               centre_3: torch.Tensor, extent: float):
-        """-> aligned image tokens (B, L, C), scene tokens (B, S, C), fine map (B, C_f, H/2, W/2), coarse width."""
+        """-> aligned image tokens (B, L, C), scene tokens (B, S, C), fine map (B, C_f, H/2, W/2) or None (coarse
+        only), coarse width."""
         B = image_B3HW.shape[0]
         coarse, fine = self.image_encoder(image_B3HW)  # (B, C, H/8, W/8), (B, C_f, H/2, W/2)
         hc, wc = coarse.shape[-2:]
+        if self.aligner is None:
+            # ablation: the encoder outputs as they are. No positional encodings either: they are there for the
+            # attention to relate tokens by position; added straight into a cosine similarity they would only
+            # make it depend on a cell's place in the image (which changes with the pose) and on xyz, in two
+            # unrelated codes that no layer is left to reconcile
+            return coarse.flatten(2).transpose(1, 2), feats_SC[None].expand(B, -1, -1), fine, wc
         img = (coarse + sine_encoding_2d(coarse.shape[1], hc, wc, coarse.device)[None]).flatten(2).transpose(1, 2)
         pts = (feats_SC + self.point_pe(points_S3, centre_3, extent))[None].expand(B, -1, -1)  # (B, S, C)
         img, pts = self.aligner(img, pts)  # (B, L, C), (B, S, C)
@@ -104,7 +156,7 @@ class GSVisLoc(nn.Module):
         """Match B images against one encoded scene. Coordinates are network-image pixels (edges at integers)."""
         img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent)
         conf, b, i, j, mconf = self.coarse(img, pts, threshold=threshold)
-        xy, var = self.fine(fine, pts[b, j], b, i, wc)
+        xy, var = self.locate(fine, pts[b, j], b, i, wc)
         return dict(conf=conf, b=b, i=i, j=j, mconf=mconf, xy=xy, var=var, points3d=points_S3[j])
 
     def forward_train(self, image_B3HW, points_S3, feats_SC, centre_3, extent, gt_b, gt_i, gt_j, fine_b=None,
@@ -113,6 +165,15 @@ class GSVisLoc(nn.Module):
         the given (ground-truth) pairs, so that the fine level learns before the coarse level is any good."""
         img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent)
         out = dict(log_conf=self.coarse.log_confidence(img, pts))
-        if fine_b is not None and len(fine_b):
+        if fine_b is not None and len(fine_b) and self.fine is not None:
             out["xy"], out["var"] = self.fine(fine, pts[fine_b, fine_j], fine_b, fine_i, wc)
         return out
+
+    def locate(self, fine_BCHW: torch.Tensor | None, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,
+               i_ids: torch.Tensor, coarse_w: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> xy (M, 2) and variance (M,) of each coarse match (network-image pixels): the fine level's, or the
+        cell centre for a coarse-only model."""
+        if self.fine is not None:
+            return self.fine(fine_BCHW, pts_feat_MC, b_ids, i_ids, coarse_w)
+        xy = torch.stack([i_ids % coarse_w, i_ids // coarse_w], -1).to(pts_feat_MC.dtype) * CELL + CELL / 2
+        return xy, torch.full((len(i_ids),), CELL_VARIANCE, dtype=xy.dtype, device=xy.device)
