@@ -22,7 +22,18 @@ def train_cmd(
     lr: float = typer.Option(1e-4, help="Adam learning rate."),
     batch_size: int = typer.Option(1, help="Views per step (they share one scene encoding)."),
     image_size: Optional[str] = typer.Option(None, help="Training resolution WxH (default: the preset's)."),
-    fine: bool = typer.Option(True, "--fine/--no-fine", help="Train the fine level (the paper skips it for multi/cross)."),
+    fine: bool = typer.Option(True, "--fine/--no-fine", help="Train the fine level (the paper skips it for multi/cross; "
+                                                             "the untrained fine heads stay in the model)."),
+    coarse_only: bool = typer.Option(False, "--coarse-only", help="Ablation: a model without the fine level (no fine "
+                                                                  "heads; matches at coarse cell centres)."),
+    freeze_image_encoder: bool = typer.Option(False, "--freeze-image-encoder",
+                                              help="Ablation: do not fine-tune the ConvFormer backbone (its coarse "
+                                                   "projection and FPN path still train)."),
+    scene_encoder: Optional[str] = typer.Option(None, "--scene-encoder", metavar="kpconv|linear",
+                                                help="linear: ablation without the 3D encoder (one linear layer on "
+                                                     "sampled Gaussians). Default: kpconv."),
+    no_align: bool = typer.Option(False, "--no-align", help="Ablation: no 3D-2D alignment (attention) module; "
+                                                            "dual-softmax straight on the encoder outputs."),
     minutes: Optional[float] = typer.Option(None, help="Stop (with a checkpoint) after this many minutes."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
@@ -45,7 +56,9 @@ def train_cmd(
         except ValueError:
             raise InputError(f"--image-size {image_size!r}: expected WxH") from None
     cfg = TrainConfig(preset=preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
-                      image_height=h, fine=fine, seed=seed)
+                      image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
+                      scene_encoder=scene_encoder, align=False if no_align else None,
+                      fine_level=False if coarse_only else None)
     if (output / "last.safetensors").exists() and not resume:
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
     rank, world = init_distributed(resolve_device(device))

@@ -7,6 +7,13 @@ Every random choice (view order, Gaussian subsample, colour jitter) is derived f
 run resumed from a checkpoint takes exactly the steps an unbroken run would. Checkpoints (every
 ``checkpoint_every`` steps and at the end of each epoch) hold the weights (safetensors + JSON), the optimizer
 state (safetensors) and the position in the run; nothing is pickled. Metrics go to ``metrics.jsonl``.
+
+Ablations (paper Table 5): ``scene_encoder="linear"``, ``align=False`` and ``fine_level=False`` change the
+model config (see stages/nets/model.py); ``freeze_image_encoder`` freezes the pretrained ConvFormer backbone (no gradient, kept in
+eval mode, not in the optimizer) while the new layers on top of it (the coarse projection, the FPN path and its
+stride-2 stem) still train: they start from random weights, so freezing them too would leave the matcher random
+projections to work with. ``fine=False`` (``--no-fine``, as the paper trains multi/cross models) only drops the
+fine loss and keeps the untrained fine heads in the model; the coarse-only ablation is ``fine_level=False``.
 """
 from __future__ import annotations
 
@@ -34,6 +41,10 @@ class TrainConfig:
     image_width: int | None = None   # network input while training (None: the preset's)
     image_height: int | None = None
     fine: bool = True            # the paper trains multi/cross without the fine level
+    freeze_image_encoder: bool = False  # ablation: the ConvFormer backbone is not fine-tuned
+    scene_encoder: str | None = None    # ablation "linear"; None: the model config's (kpconv)
+    align: bool | None = None           # ablation False; None: the model config's (True)
+    fine_level: bool | None = None      # ablation False (coarse only, no fine heads); None: the model config's
     max_fine: int = 256          # ground-truth pairs given to the fine level per view
     colour_jitter: float = 0.2
     val_views: int = 10          # validation views per scene (evenly spaced among the test views)
@@ -48,12 +59,15 @@ class TrainConfig:
             raise InputError(f"--mode {self.mode!r}: expected one of {', '.join(MODES)}")
         if self.batch_size < 1 or self.epochs < 1:
             raise InputError("--batch-size and --epochs must be at least 1")
+        if self.scene_encoder not in (None, "kpconv", "linear"):
+            raise InputError(f"--scene-encoder {self.scene_encoder!r}: expected kpconv or linear")
 
     def to_json(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_json(cls, d: dict) -> "TrainConfig":
+        """Keys a checkpoint lacks (one written before they existed) take their defaults."""
         d = dict(d)
         d["val_thresholds"] = tuple(d.get("val_thresholds", (0.0, 0.05, 0.2)))
         return cls(**d)
@@ -86,9 +100,13 @@ def init_distributed(device: str) -> tuple[int, int]:
 
 
 def _trajectory(cfg: TrainConfig) -> dict:
-    """The settings that decide which steps a run takes (a resumed run may extend epochs or change validation)."""
+    """The settings that decide which steps a run takes (a resumed run may extend epochs or change validation).
+
+    The model-side switches (scene_encoder, align, fine_level) are left to the comparison of the model configs,
+    which sees the value they resolve to: ``--scene-encoder kpconv`` given or not is the same run.
+    """
     d = cfg.to_json()
-    for k in ("epochs", "val_views", "val_thresholds", "checkpoint_every"):
+    for k in ("epochs", "val_views", "val_thresholds", "checkpoint_every", "scene_encoder", "align", "fine_level"):
         d.pop(k)
     return d
 
@@ -131,6 +149,9 @@ class Trainer:
         if cfg.image_width or cfg.image_height:
             mcfg = mcfg.with_(image_width=cfg.image_width or mcfg.image_width,
                               image_height=cfg.image_height or mcfg.image_height)
+        ablate = {k: getattr(cfg, k) for k in ("scene_encoder", "align", "fine_level") if getattr(cfg, k) is not None}
+        if ablate:
+            mcfg = mcfg.with_(**ablate)
         self.mcfg = mcfg
         self.steps = [(si, vi) for si, s in enumerate(self.train_scenes) for vi in range(len(s.data.train))]
         if not self.steps:
@@ -144,7 +165,9 @@ class Trainer:
 
             for p in self.model.state_dict().values():
                 dist.broadcast(p, 0)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        if cfg.freeze_image_encoder:
+            self.model.image_encoder.backbone.requires_grad_(False)
+        self.opt = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad], lr=cfg.lr)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         self.best = -1.0
         self.train_seconds = 0.0  # training wall time over every run of this folder (validation included)
@@ -206,6 +229,13 @@ class Trainer:
                           self.cfg.rel_tol, self.cfg.abs_tol_voxels * voxel)
 
     # ---------------------------------------------------------------- training
+    def _train_mode(self) -> None:
+        """Training mode, except a frozen backbone: it stays in eval mode so that nothing in it (normalisation
+        statistics, dropout or drop-path) moves or changes its output."""
+        self.model.train()
+        if self.cfg.freeze_image_encoder:
+            self.model.image_encoder.backbone.eval()
+
     def train_step(self, epoch: int, k: int, update: bool = True) -> dict:
         """Step k of epoch: one scene encoding, ``batch_size`` views; returns the logged numbers.
         ``update=False`` only evaluates the loss of that step (same inputs, no optimizer step)."""
@@ -213,7 +243,7 @@ class Trainer:
 
         from .nets.losses import coarse_loss, fine_loss
 
-        self.model.train()
+        self._train_mode()
         order = self._epoch_order(epoch)
         picks = [self.steps[i] for i in order[k * self.cfg.batch_size:(k + 1) * self.cfg.batch_size]]
         if not picks:  # the last step of an epoch may be empty on some ranks: take part in the all-reduce only
@@ -226,6 +256,7 @@ class Trainer:
         Q, F = self.model.encode_scene(scene_in)
         q_np = Q.detach().cpu().numpy()
         imgs, gb, gi, gj, fb, fi, fj, fxy = [], [], [], [], [], [], [], []
+        train_fine = self.cfg.fine and self.mcfg.fine_level
         for b, (_, vi) in enumerate(picks):
             view = s.data.train[vi]
             imgs.append(self._image(view, rng))
@@ -233,7 +264,7 @@ class Trainer:
             gb.append(np.full(len(gt.i_ids), b))
             gi.append(gt.i_ids)
             gj.append(gt.j_ids)
-            sel = rng.permutation(len(gt.i_ids))[: self.cfg.max_fine] if self.cfg.fine else np.zeros(0, int)
+            sel = rng.permutation(len(gt.i_ids))[: self.cfg.max_fine] if train_fine else np.zeros(0, int)
             fb.append(np.full(len(sel), b))
             fi.append(gt.i_ids[sel])
             fj.append(gt.j_ids[sel])
@@ -253,6 +284,8 @@ class Trainer:
             if len(gb):
                 loss.backward()
             for p in self.model.parameters():
+                if not p.requires_grad:
+                    continue
                 if p.grad is None:
                     p.grad = torch.zeros_like(p)
                 dist.all_reduce(p.grad)
@@ -298,7 +331,7 @@ class Trainer:
                     conf = self.model.coarse.confidence(img, pts)
                     for th in self.cfg.val_thresholds:
                         b, i, j = mutual_nearest(conf, th)
-                        xy, _ = self.model.fine(fine, pts[b, j], b, i, wc)
+                        xy, _ = self.model.locate(fine, pts[b, j], b, i, wc)
                         kp = xy.cpu().numpy() * [view.camera.width / W, view.camera.height / H]
                         r = solve(kp, Q[j].cpu().numpy(), view.camera, PnPConfig())
                         errs[th].append(pose_errors(r.cam_from_world, view.cam_from_world) if r.success
