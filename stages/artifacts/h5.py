@@ -30,6 +30,11 @@ REQUIRED = {
     "matches": [],
     "poses": [],
 }
+# datasets every query group of a format holds (a group without one is an incomplete file, not a crash)
+REQUIRED_PER_QUERY = {
+    "matches": ["keypoints", "points3D", "scores"],
+    "poses": ["success", "num_matches", "num_inliers"],
+}
 
 
 class ArtifactError(InputError):
@@ -89,9 +94,7 @@ def open_h5(path: str | Path, fmt: str, *, scene_id: str | None = None) -> "h5py
         got = _attr(f, "format")
         if got != fmt:
             raise ArtifactError(f"is a {got or 'non-gsvisloc'} file, expected format {fmt!r}", path)
-        version = int(f.attrs.get("schema_version", -1))
-        if not 1 <= version <= SCHEMA_VERSION:
-            raise ArtifactError(f"schema_version {version} is not supported (this gsvisloc reads 1..{SCHEMA_VERSION})", path)
+        _check_version(f, path)
         for key in ("config", "inputs", "scene_id"):
             if key not in f.attrs:
                 raise ArtifactError(f"root attribute {key!r} is missing", path)
@@ -105,6 +108,34 @@ def open_h5(path: str | Path, fmt: str, *, scene_id: str | None = None) -> "h5py
         f.close()
         raise
     return f
+
+
+def _check_version(f: "h5py.File", path: Path) -> None:
+    """A file of another schema_version is refused with a hint that says which side is out of date."""
+    raw = f.attrs.get("schema_version")
+    try:
+        version = int(raw)
+    except (TypeError, ValueError):
+        raise ArtifactError(f"schema_version {raw!r} is missing or not an integer", path) from None
+    if version > SCHEMA_VERSION:
+        raise ArtifactError(f"schema_version {version} is not supported (this gsvisloc reads 1..{SCHEMA_VERSION}): "
+                            "it was written by a newer gsvisloc; upgrade gsvisloc", path)
+    if version < 1:
+        raise ArtifactError(f"schema_version {version} is not supported (this gsvisloc reads 1..{SCHEMA_VERSION}): "
+                            "it was written by an older gsvisloc; rerun the stage that made it", path)
+
+
+def query_datasets(f: "h5py.File", name: str, fmt: str, path: str | Path) -> "h5py.Group":
+    """The group of query ``name``, checked to hold every dataset its format requires."""
+    import h5py
+
+    g = f.get(name)
+    if not isinstance(g, h5py.Group):
+        raise ArtifactError(f"query {name!r} has no group", path)
+    missing = [d for d in REQUIRED_PER_QUERY.get(fmt, []) if not isinstance(g.get(d), h5py.Dataset)]
+    if missing:
+        raise ArtifactError(f"incomplete {fmt} file: query {name!r} lacks datasets {', '.join(missing)}", path)
+    return g
 
 
 def _attr(f, key: str) -> str:
@@ -150,8 +181,11 @@ def _input_ids(inputs: dict) -> dict:
 
 def query_group(f: "h5py.File", name: str) -> "h5py.Group":
     """The group of one query (created, nested on '/'); fails if it exists already."""
-    if not name or name.startswith("/") or any(c.isspace() for c in name):
-        raise InputError(f"query name {name!r} must be a relative path without whitespace")
+    from ..geometry.textio import name_fault
+
+    fault = name_fault(name)
+    if fault:
+        raise InputError(f"query name {name!r} {fault}; it must be a relative path without whitespace")
     g = f.create_group(name)
     g.attrs["query_name"] = name
     return g

@@ -30,12 +30,20 @@ def rotmat_from_wxyz(q) -> np.ndarray:
     ], -2)
 
 
+def canonical_wxyz(q) -> np.ndarray:
+    """The one sign of a quaternion that text files write: w > 0, or, for a half turn (w = 0), the first
+    non-zero component positive; so that every path to the same rotation prints the same numbers."""
+    q = np.asarray(q, np.float64)
+    nz = np.flatnonzero(q)
+    q = -q if len(nz) and q[nz[0]] < 0 else q
+    return q + 0.0  # no negative zeros in the text either
+
+
 def wxyz_from_rotmat(R) -> np.ndarray:
-    """Rotation matrix (3, 3) -> unit wxyz quaternion with w >= 0."""
+    """Rotation matrix (3, 3) -> unit wxyz quaternion in :func:`canonical_wxyz` form (w >= 0)."""
     import pycolmap
 
-    q = quat_xyzw_to_wxyz(pycolmap.Rotation3d(np.asarray(R, np.float64)).quat)
-    return q if q[0] >= 0 else -q
+    return canonical_wxyz(quat_xyzw_to_wxyz(pycolmap.Rotation3d(np.asarray(R, np.float64)).quat))
 
 
 def rigid_from_wxyz_t(q_wxyz, t):
@@ -50,8 +58,7 @@ def rigid_from_wxyz_t(q_wxyz, t):
 
 
 def wxyz_t_from_rigid(rigid) -> tuple[np.ndarray, np.ndarray]:
-    q = quat_xyzw_to_wxyz(rigid.rotation.quat)
-    return (q if q[0] >= 0 else -q), np.asarray(rigid.translation, np.float64)
+    return canonical_wxyz(quat_xyzw_to_wxyz(rigid.rotation.quat)), np.asarray(rigid.translation, np.float64)
 
 
 def rigid_from_matrix(M) -> "pycolmap.Rigid3d":

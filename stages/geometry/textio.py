@@ -4,10 +4,13 @@
 - results / poses: ``name qw qx qy qz tx ty tz`` per line (cam_from_world)
 
 Blank lines and lines starting with ``#`` are skipped. Names are paths relative to the image folder and may
-not contain whitespace. Every reader fault is an InputError naming the file and the line.
+not contain whitespace; they must stay inside that folder (no absolute path, no ``..``, ``.`` or empty
+component), since they are joined to it for reading images and writing pictures and become HDF5 group paths.
+Every reader fault is an InputError naming the file and the line.
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +33,24 @@ def _lines(path: Path):
             yield num, s.split()
 
 
+def name_fault(name: str) -> str | None:
+    """Why ``name`` is not a plain relative path inside the image folder (None when it is one)."""
+    if not name or any(c.isspace() for c in name):
+        return "is empty or contains whitespace"
+    if name.startswith(("/", "\\")) or re.match(r"[A-Za-z]:[\\/]", name):
+        return "is an absolute path; names are relative to the image folder"
+    parts = name.replace("\\", "/").split("/")
+    if ".." in parts:
+        return "escapes the image folder ('..')"
+    if any(p in ("", ".") for p in parts):
+        return "has an empty or '.' path component"
+    return None
+
+
 def _check_name(name: str, path: Path, num: int, seen: set) -> None:
+    fault = name_fault(name)
+    if fault:
+        raise InputError(f"line {num}: name {name!r} {fault}", path)
     if name in seen:
         raise InputError(f"line {num}: duplicate name {name!r}", path)
     seen.add(name)
