@@ -32,11 +32,15 @@ def create_backbone(name: str, weights: str | Path | None) -> nn.Module:
         return timm.create_model(name, pretrained=False, **kw)
     if str(weights) == "hub":
         return timm.create_model(name, pretrained=True, **kw)
+    from ..errors import InputError
+    from .weights import sniff_weights
+
     path = Path(weights)
     if not path.is_file():
-        from ..errors import InputError
-
         raise InputError("backbone weights file not found", path)
+    sniff_weights(path)  # timm would torch.load (unpickle) anything that is not named .safetensors
+    if path.suffix != ".safetensors":
+        raise InputError("backbone weights must be a .safetensors file (timm chooses its loader by the name)", path)
     return timm.create_model(name, pretrained=True, pretrained_cfg_overlay=dict(file=str(path)), **kw)
 
 

@@ -1,4 +1,9 @@
-"""Model checkpoints: weights in safetensors, the model config in JSON beside them. Never a pickle."""
+"""Model checkpoints: weights in safetensors, the model config in JSON beside them. Never a pickle.
+
+Unpickling runs whatever code the file names, so a checkpoint from elsewhere must never be unpickled:
+weights are read by ``safetensors`` only (a JSON header and raw tensor bytes), and a PyTorch pickle or zip
+checkpoint is recognised by its first bytes and refused with a hint, before anything parses it.
+"""
 from __future__ import annotations
 
 import json
@@ -8,6 +13,24 @@ from ..errors import InputError
 from .config import ModelConfig
 
 FORMAT = "gsvisloc-model"
+PICKLE_HINT = ("gsvisloc loads safetensors only and never unpickles a checkpoint (unpickling can run code); "
+               "convert it where you trust it: safetensors.torch.save_file(torch.load(f, weights_only=True), out)")
+
+
+def sniff_weights(path: Path) -> None:
+    """Refuse a file that is not safetensors from its first bytes; a pickle (torch.save) gets a hint."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError as e:
+        raise InputError(f"cannot read ({e.strerror})", path) from None
+    if head.startswith(b"PK\x03\x04"):
+        raise InputError(f"is a PyTorch zip/pickle checkpoint (torch.save), not safetensors; {PICKLE_HINT}", path)
+    if len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5:
+        raise InputError(f"is a Python pickle, not safetensors; {PICKLE_HINT}", path)
+    # safetensors: an 8-byte little-endian header length, then a JSON object
+    if len(head) < 9 or head[8:9] != b"{" or int.from_bytes(head[:8], "little") > path.stat().st_size:
+        raise InputError("not a safetensors file (no safetensors header)", path)
 
 
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
@@ -35,6 +58,20 @@ def save_model(model, path: str | Path, extra: dict | None = None) -> Path:
     return weights
 
 
+def read_model_json(path: str | Path) -> dict:
+    """The ``model`` section of a checkpoint's JSON (without building the network); InputError when bad."""
+    _, cfg_path = checkpoint_paths(path)
+    if not cfg_path.is_file():
+        raise InputError("model checkpoint file not found (expected NAME.safetensors with NAME.json)", cfg_path)
+    try:
+        meta = json.loads(cfg_path.read_text())
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"format is {meta.get('format')!r}, not {FORMAT!r}")
+        return dict(meta["model"])
+    except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError) as e:
+        raise InputError(f"bad model config ({e})".replace("\n", " "), cfg_path) from None
+
+
 def load_model(path: str | Path, device: str = "cpu"):
     """(model in eval mode, model_id = sha256 of the weights file). Config and weights must agree exactly."""
     import torch
@@ -45,6 +82,8 @@ def load_model(path: str | Path, device: str = "cpu"):
     from .model import GSVisLoc
 
     weights, cfg_path = checkpoint_paths(path)
+    if weights.is_file():
+        sniff_weights(weights)
     for p in (weights, cfg_path):
         if not p.is_file():
             raise InputError("model checkpoint file not found (expected NAME.safetensors with NAME.json)", p)
