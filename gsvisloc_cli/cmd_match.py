@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, OverwriteOpt, QuietOpt, app, guarded
+from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded
 
 ModelOpt = typer.Option(..., "--model", "-m", help="Model checkpoint: NAME.safetensors with NAME.json beside it.")
 
@@ -56,6 +56,7 @@ def match_cmd(
     threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
     image_size: Optional[str] = typer.Option(None, help="Network input WxH (default: the model's, e.g. 480x480)."),
     shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
+    max_image_pixels: int = MaxPixelsOpt,
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
     debug: bool = DebugOpt,
 ):
@@ -70,7 +71,7 @@ def match_cmd(
     if (query is None) == (queries is None):
         raise InputError("give exactly one of --query IMG or --queries LIST --images DIR")
     if query is not None:
-        cam, warning = single_query_camera(query, camera)
+        cam, warning = single_query_camera(query, camera, max_image_pixels)
         if warning and not quiet:
             warn(warning)
         qdict, folder = {query.name: cam}, query.parent
@@ -86,7 +87,8 @@ def match_cmd(
             w, h = (int(v) for v in image_size.lower().split("x"))
         except ValueError:
             raise InputError(f"--image-size {image_size!r}: expected WxH, e.g. 480x480") from None
-    cfg = match.MatchConfig(threshold=threshold, image_width=w, image_height=h, device=device)
+    cfg = match.MatchConfig(threshold=threshold, image_width=w, image_height=h, device=device,
+                            max_image_pixels=max_image_pixels)
     with progress_bar("matching queries", enabled=not quiet) as update:
         path = match.run(cfg, scene, qdict, folder, model, output, overwrite=overwrite,
                          shard=match.parse_shard(shard), progress=update)

@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 
-from .app import DebugOpt, JsonOpt, OverwriteOpt, QuietOpt, app, guarded
+from .app import DebugOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded
 
 
 @app.command("pnp")
@@ -88,6 +88,7 @@ def refine_cmd(
     min_inliers: int = typer.Option(20, help="An iteration with fewer inliers keeps the previous pose."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Write per query: matches coloured by reprojection "
                                                            "error, and query | input-pose render | refined render."),
+    max_image_pixels: int = MaxPixelsOpt,
     overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
     """GS-CPR: render the 3DGS at each pose, match the query to the render, lift with depth, PnP again."""
@@ -95,7 +96,8 @@ def refine_cmd(
 
     from .console import err, kv_table, print_json, progress_bar
 
-    cfg = refine.RefineConfig(iterations=iterations, matcher=matcher, max_error=max_error, min_inliers=min_inliers)
+    cfg = refine.RefineConfig(iterations=iterations, matcher=matcher, max_error=max_error, min_inliers=min_inliers,
+                              max_image_pixels=max_image_pixels)
     with progress_bar("refining poses", enabled=not quiet) as update:
         path = refine.run(cfg, poses, scene, images, output, queries, poses_txt, overwrite=overwrite, progress=update,
                           viz_dir=viz)

@@ -11,17 +11,75 @@ from .errors import InputError
 DEFAULT_FOV_DEG = 60.0  # horizontal field of view assumed when neither --camera nor EXIF gives a focal length
 
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB; InputError when the file is missing or not an image."""
-    import cv2
+DEFAULT_MAX_PIXELS = 100_000_000  # decoding more pixels than this is refused (a corrupt or hostile header)
+ORIENTATION_TAG = 0x0112
+
+
+def read_rgb(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of the pixels as stored; InputError for a missing, corrupt or oversized file.
+
+    Decoded by Pillow, which (unlike OpenCV) fails on a truncated JPEG instead of filling it with grey.
+    Grayscale and palette images become RGB, alpha is dropped, 16-bit samples keep their high byte. The EXIF
+    orientation is not applied: camera sizes and intrinsics refer to the stored pixels, as in COLMAP.
+    ``max_pixels`` (0: no limit) is checked from the header, before anything is decoded.
+    """
+    import warnings
+
+    from PIL import Image
 
     path = Path(path)
     if not path.is_file():
         raise InputError("no such image file", path)
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError("not a readable image (PNG, JPEG, ...)", path)
-    return img[:, :, ::-1].copy()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own limit applies
+            im = Image.open(path)
+    except Image.DecompressionBombError as e:
+        raise InputError(f"image too large to decode safely ({e})", path) from None
+    except (OSError, ValueError, SyntaxError):
+        raise InputError("not a readable image (PNG, JPEG, ...)", path) from None
+    with im:
+        w, h = im.size
+        if max_pixels and w * h > max_pixels:
+            raise InputError(f"image is {w}x{h} = {w * h:,} pixels, more than the limit of {max_pixels:,} "
+                             "(raise it with --max-image-pixels, 0 for none)", path)
+        try:
+            im.load()
+        except (OSError, ValueError, SyntaxError) as e:
+            raise InputError(f"corrupt or truncated image ({e})", path) from None
+        return _to_rgb8(im, path)
+
+
+def _to_rgb8(im, path: Path) -> np.ndarray:
+    """A loaded Pillow image -> (H, W, 3) uint8."""
+    if im.mode in ("I;16", "I;16L", "I;16B", "I;16N"):
+        gray = (np.asarray(im, np.uint16) >> 8).astype(np.uint8)  # Pillow's convert() would clip at 255
+        return np.repeat(gray[:, :, None], 3, axis=2)
+    if im.mode in ("I", "F"):
+        raise InputError(f"unsupported pixel format {im.mode!r} (32-bit samples); save it as 8- or 16-bit", path)
+    return np.ascontiguousarray(np.asarray(im.convert("RGB"), np.uint8))
+
+
+def exif_orientation(path: str | Path) -> int:
+    """The EXIF orientation tag (1 = as stored, 5-8 = rotated by 90 degrees); 1 when there is none."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return int(im.getexif().get(ORIENTATION_TAG, 1))
+    except Exception:  # noqa: BLE001 - no readable EXIF is no rotation
+        return 1
+
+
+def check_size(path: str | Path, width: int, height: int, camera, what: str = "its camera") -> None:
+    """The image must have its camera's size; a hint when an EXIF rotation explains the difference."""
+    if (width, height) == (camera.width, camera.height):
+        return
+    hint = ""
+    if (height, width) == (camera.width, camera.height) and exif_orientation(path) in (5, 6, 7, 8):
+        hint = ("; the file has an EXIF rotation of 90 degrees, which gsvisloc does not apply (sizes and "
+                "intrinsics refer to the stored pixels, as in COLMAP): give the camera of the stored image")
+    raise InputError(f"image is {width}x{height} but {what} says {camera.width}x{camera.height}{hint}", path)
 
 
 def exif_focal_px(path: str | Path, width: int, height: int) -> float | None:
@@ -48,16 +106,16 @@ def exif_focal_px(path: str | Path, width: int, height: int) -> float | None:
     return None
 
 
-def single_query_camera(image: str | Path, camera_text: str | None) -> tuple["pycolmap.Camera", str | None]:
+def single_query_camera(image: str | Path, camera_text: str | None, max_pixels: int = DEFAULT_MAX_PIXELS,
+                        ) -> tuple["pycolmap.Camera", str | None]:
     """The camera of one query image, and a warning saying where its intrinsics came from (None if given)."""
     from .geometry import make_camera, parse_camera
 
-    rgb = read_rgb(image)
+    rgb = read_rgb(image, max_pixels)
     h, w = rgb.shape[:2]
     if camera_text:
         cam = parse_camera(camera_text)
-        if (cam.width, cam.height) != (w, h):
-            raise InputError(f"image is {w}x{h} but --camera says {cam.width}x{cam.height}", image)
+        check_size(image, w, h, cam, "--camera")
         return cam, None
     f = exif_focal_px(image, w, h)
     if f:

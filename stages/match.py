@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from .errors import InputError
+from .images import DEFAULT_MAX_PIXELS
 
 
 @dataclass(frozen=True)
@@ -24,10 +25,12 @@ class MatchConfig:
     image_width: int | None = None      # network input size; None: the model's (paper 480x480)
     image_height: int | None = None
     device: str = "auto"
+    max_image_pixels: int = DEFAULT_MAX_PIXELS  # larger query images are refused (0: no limit)
 
     def to_json(self) -> dict:
         d = asdict(self)
         d.pop("device")
+        d.pop("max_image_pixels")  # does not change the result
         return d
 
 
@@ -56,7 +59,7 @@ def resolve_scene_features(scene: str | Path, model: str | Path, cache_dir: Path
     import h5py
 
     from . import encode_scene, prep_gs
-    from .nets.weights import checkpoint_paths
+    from .nets.weights import read_model_json
 
     scene = Path(scene)
     fmt = None
@@ -75,9 +78,9 @@ def resolve_scene_features(scene: str | Path, model: str | Path, cache_dir: Path
         return scene
     scene_h5 = scene
     if fmt is None:  # a raw 3DGS: prep-gs with the opacity filter the model was trained with
-        cfg = json.loads(checkpoint_paths(model)[1].read_text())["model"]
+        cfg = read_model_json(model)
         scene_h5 = cache_dir / f"{stem}_scene.h5"
-        prep_gs.run(prep_gs.PrepConfig(min_opacity=cfg["min_opacity"], max_gaussians=100_000), scene, scene_h5,
+        prep_gs.run(prep_gs.PrepConfig(min_opacity=cfg.get("min_opacity", 0.9), max_gaussians=100_000), scene, scene_h5,
                     overwrite=overwrite)
     out = cache_dir / f"{stem}_scene_feats.h5"
     return encode_scene.run(encode_scene.EncodeConfig(device=device), scene_h5, model, out, overwrite=overwrite)
@@ -93,7 +96,7 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     from .devices import resolve_device
     from .encode_scene import load_features
     from .geometry import camera_to_text
-    from .images import read_rgb
+    from .images import check_size, read_rgb
     from .nets.weights import load_model
 
     output, images = Path(output), Path(images)
@@ -119,10 +122,9 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
         todo = [n for n in names if n not in writer.done]
         for done, name in enumerate(todo, 1):
             cam = queries[name]
-            rgb = read_rgb(images / name)
+            rgb = read_rgb(images / name, config.max_image_pixels)
             h, w = rgb.shape[:2]
-            if (w, h) != (cam.width, cam.height):
-                raise InputError(f"image is {w}x{h} but its camera says {cam.width}x{cam.height}", images / name)
+            check_size(images / name, w, h, cam)
             with torch.no_grad():
                 out = net(_to_tensor(rgb, W, H, device), points, feats, centre, sf["pe_extent"],
                           threshold=config.threshold)

@@ -92,7 +92,7 @@ def result_datasets(r: PoseResult) -> tuple[dict, dict]:
 def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: str | Path | None = None,
         overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> Path:
     """Solve every query of ``matches``; write poses.h5 and the hloc text file (default: beside, .txt)."""
-    from .artifacts import BatchWriter, file_input, open_h5, query_names
+    from .artifacts import BatchWriter, file_input, open_h5, query_datasets, query_names
     from .geometry import parse_camera
 
     output = Path(output)
@@ -104,12 +104,16 @@ def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: s
                          model_id=None if model_id is None else str(model_id), overwrite=overwrite) as writer:
             todo = [n for n in names if n not in writer.done]
             for done, name in enumerate(todo, 1):
-                g = f[name]
+                g = query_datasets(f, name, "matches", matches)
                 try:
                     cam = parse_camera(str(g.attrs["camera"]))
                 except (KeyError, InputError) as e:
                     raise InputError(f"query {name}: no valid camera attribute ({e})", matches) from None
-                r = solve(g["keypoints"][...], g["points3D"][...], cam, config)
+                kp, X = g["keypoints"][...], g["points3D"][...]
+                if kp.ndim != 2 or kp.shape[1:] != (2,) or X.shape != (len(kp), 3):
+                    raise InputError(f"query {name}: keypoints {kp.shape} and points3D {X.shape} are not (M, 2) "
+                                     "and (M, 3)", matches)
+                r = solve(kp, X, cam, config)
                 ds, attrs = result_datasets(r)
                 writer.add(name, ds, {**attrs, "camera": str(g.attrs["camera"])})
                 if progress:
@@ -120,12 +124,12 @@ def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: s
 
 def read_results(path: str | Path) -> dict[str, dict]:
     """{name: {success, reason, num_matches, num_inliers, cam_from_world or None}} of a poses.h5."""
-    from .artifacts import open_h5, query_names
+    from .artifacts import open_h5, query_datasets, query_names
 
     out = {}
     with open_h5(path, "poses") as f:
         for name in query_names(f):
-            g = f[name]
+            g = query_datasets(f, name, "poses", path)
             out[name] = {"success": bool(g["success"][()]), "reason": str(g.attrs.get("reason", "")),
                          "camera": str(g.attrs.get("camera", "")),
                          "num_matches": int(g["num_matches"][()]), "num_inliers": int(g["num_inliers"][()]),

@@ -15,6 +15,7 @@ from typing import Callable
 import numpy as np
 
 from .errors import InputError
+from .images import DEFAULT_MAX_PIXELS
 from .pnp import PnPConfig, PoseResult, solve
 
 
@@ -27,13 +28,16 @@ class RefineConfig:
     min_alpha: float = 0.5        # render pixels less opaque than this have no reliable depth
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 0
+    max_image_pixels: int = DEFAULT_MAX_PIXELS  # larger query images are refused (0: no limit)
 
     def __post_init__(self):
         if self.iterations < 1:
             raise InputError(f"--iterations {self.iterations} must be at least 1")
 
     def to_json(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d.pop("max_image_pixels")  # does not change the result
+        return d
 
     def pnp(self) -> PnPConfig:
         return PnPConfig(max_error=self.max_error, min_inliers=self.min_inliers, seed=self.seed)
@@ -104,10 +108,10 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
     """Refine every query of ``poses`` (poses.h5, or hloc text with ``queries``) against the full 3DGS."""
     import h5py
 
-    from .artifacts import BatchWriter, file_input, sha256_file
+    from .artifacts import BatchWriter, file_input, open_h5, sha256_file
     from .gaussians import load_gaussians, resolve_scene_path
     from .geometry import camera_to_text, parse_camera, read_poses, read_queries
-    from .images import read_rgb
+    from .images import check_size, read_rgb
     from .matchers import get_matcher
     from .pnp import read_results, write_poses_txt
 
@@ -115,10 +119,9 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
     src = resolve_scene_path(scene)
     scene_id = sha256_file(src)
     if poses.is_file() and h5py.is_hdf5(poses):
+        with open_h5(poses, "poses", scene_id=scene_id):  # poses of another scene are refused, --queries or not
+            pass
         init = read_results(poses)
-        with h5py.File(poses) as f:
-            if str(f.attrs.get("scene_id", scene_id)) != scene_id and queries is None:
-                raise InputError(f"poses were made for scene {str(f.attrs['scene_id'])[:12]}…, not {src}", poses)
         cams = {n: r["camera"] for n, r in init.items()}
         if queries is not None:
             cams.update({n: camera_to_text(c) for n, c in read_queries(queries).items()})
@@ -149,7 +152,8 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                            {**attrs, "reason": f"no initial pose ({reason})" if reason else "no initial pose"})
             else:
                 cam = parse_camera(cams[name])
-                rgb = read_rgb(images / name)
+                rgb = read_rgb(images / name, config.max_image_pixels)
+                check_size(images / name, rgb.shape[1], rgb.shape[0], cam)
                 out = refine_query(g, rgb, cam, pose0, config, matcher)
                 if viz_dir is not None:
                     write_viz(Path(viz_dir), name, g, rgb, cam, np.asarray(pose0, np.float64)[:3], out,
