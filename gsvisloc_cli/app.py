@@ -1,12 +1,17 @@
 """The ``gsvisloc`` command line: thin Typer wrappers around ``stages.<stage>.run``.
 
 Exit codes: 0 success, 2 bad input or usage (one line naming the file and the fault), 1 internal error
-(traceback only with --debug). Tables and progress go to stderr; ``--json`` writes a summary to stdout.
+(traceback only with --debug), 130 after Ctrl-C and 143 after SIGTERM (both stop cleanly: batch stages write
+the queries they finished, so that a rerun continues). Tables and progress go to stderr; ``--json`` writes a
+summary to stdout; Python warnings become single ``warning:`` lines.
 """
 from __future__ import annotations
 
 import functools
+import signal
 import sys
+import warnings
+
 import typer
 
 from stages import __version__
@@ -33,6 +38,8 @@ JsonOpt = typer.Option(False, "--json", help="Print a machine-readable summary o
 DebugOpt = typer.Option(False, "--debug", help="Show the traceback of an internal error.")
 OverwriteOpt = typer.Option(False, "--overwrite", help="Replace an existing output instead of skipping it.")
 DeviceOpt = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda.")
+MaxPixelsOpt = typer.Option(100_000_000, "--max-image-pixels", help="Refuse query images with more pixels than "
+                                                                    "this (checked before decoding; 0: no limit).")
 
 
 def _fail(command: str, message: str, code: int) -> None:
@@ -40,8 +47,36 @@ def _fail(command: str, message: str, code: int) -> None:
     raise typer.Exit(code)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a cluster's pre-emption, ``kill``) raised like Ctrl-C, so that the same clean stop runs."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def _keep_sigterm_handler(command: str) -> None:
+    """pycolmap installs glog's failure handler for SIGTERM when it is imported (a stack dump, then death
+    without cleanup); import it up front and put ours back. Only where ``main`` installed ours (not under a
+    test runner), and not for prep-gs, which never imports pycolmap and stays light."""
+    if command == "prep-gs" or signal.getsignal(signal.SIGTERM) is not _on_sigterm:
+        return
+    import pycolmap  # noqa: F401  (every other command imports it anyway)
+
+    signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+def _show_warning(quiet: bool):
+    def show(message, category, filename, lineno, file=None, line=None):
+        if not quiet:
+            sys.stderr.write(f"warning: {str(message).splitlines()[0] if str(message) else category.__name__}\n")
+
+    return show
+
+
 def guarded(command: str):
-    """Turn InputError into exit 2 with one line, anything else into exit 1 (traceback with --debug)."""
+    """Turn InputError into exit 2 with one line, anything else into exit 1 (traceback with --debug);
+    Ctrl-C and SIGTERM into a clean stop (130, 143) that keeps finished work."""
 
     def wrap(fn):
         @functools.wraps(fn)
@@ -49,13 +84,18 @@ def guarded(command: str):
             from stages.errors import InputError
 
             try:
-                return fn(*args, **kwargs)
+                _keep_sigterm_handler(command)
+                with warnings.catch_warnings():
+                    warnings.showwarning = _show_warning(bool(kwargs.get("quiet")))
+                    return fn(*args, **kwargs)
             except (typer.Exit, typer.Abort):
                 raise
             except InputError as e:
                 _fail(command, str(e).splitlines()[0] if str(e) else type(e).__name__, 2)
-            except KeyboardInterrupt:
-                _fail(command, "interrupted", 130)
+            except KeyboardInterrupt as e:
+                what = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+                _fail(command, f"{what}: finished queries are kept; rerun the same command to continue",
+                      143 if isinstance(e, Terminated) else 130)
             except Exception as e:  # noqa: BLE001 - the CLI boundary
                 if kwargs.get("debug"):
                     raise
@@ -90,4 +130,5 @@ from . import cmd_render  # noqa: E402,F401  render
 
 
 def main() -> None:
+    signal.signal(signal.SIGTERM, _on_sigterm)
     app(prog_name="gsvisloc")

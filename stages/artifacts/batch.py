@@ -3,6 +3,8 @@
 Results are buffered and flushed every ``flush_every`` queries: the current file is copied to a temporary
 file beside it, the new query groups are appended there, and the copy replaces the file (``os.replace``).
 A reader therefore always sees a complete, valid file, and a rerun skips the queries it already holds.
+The writer holds the output's lock file (:mod:`.lock`) from opening to closing, so that a second process
+writing the same file is refused instead of silently dropping the first one's queries.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import numpy as np
 from ..errors import InputError
 from .atomic import atomic_path
 from .h5 import _input_ids, open_h5, query_group, query_names, read_meta, write_h5
+from .lock import OutputLock
 
 
 class BatchWriter:
@@ -24,11 +27,16 @@ class BatchWriter:
         self.config, self.inputs, self.scene_id, self.model_id = config, inputs, scene_id, model_id
         self.pending: dict[str, dict] = {}
         self.done: set[str] = set()
-        if self.path.exists() and not overwrite:
-            self.done = set(self._existing_names())
-        else:
-            write_h5(self.path, fmt, config=config, inputs=inputs, scene_id=scene_id, model_id=model_id,
-                     fill=lambda f: None)
+        self.lock = OutputLock(self.path).acquire()
+        try:
+            if self.path.exists() and not overwrite:
+                self.done = set(self._existing_names())
+            else:
+                write_h5(self.path, fmt, config=config, inputs=inputs, scene_id=scene_id, model_id=model_id,
+                         fill=lambda f: None)
+        except BaseException:
+            self.lock.release()
+            raise
 
     def _existing_names(self) -> list[str]:
         try:
@@ -73,5 +81,12 @@ class BatchWriter:
     def __enter__(self) -> "BatchWriter":
         return self
 
+    def close(self) -> None:
+        """Write what is pending and release the lock."""
+        try:
+            self.flush()
+        finally:
+            self.lock.release()
+
     def __exit__(self, *exc) -> None:
-        self.flush()  # also after Ctrl-C: what was computed is kept
+        self.close()  # also after Ctrl-C or SIGTERM: what was computed is kept
