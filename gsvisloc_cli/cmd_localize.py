@@ -6,7 +6,7 @@ from typing import List, Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, OverwriteOpt, QuietOpt, app, guarded
+from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded
 
 
 @app.command("localize")
@@ -18,7 +18,8 @@ def localize_cmd(
                                                                 "else a 60 degree field of view)."),
     queries: Optional[Path] = typer.Option(None, "--queries", help="hloc query list 'name MODEL W H params...'."),
     images: Optional[Path] = typer.Option(None, "--images", help="Folder the query names are relative to."),
-    model: Path = typer.Option(..., "--model", "-m", help="Model checkpoint (NAME.safetensors + NAME.json)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (NAME.safetensors + "
+                                                                     "NAME.json)."),
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (every stage's artifact, poses.txt)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations (0: PnP poses only)."),
     threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
@@ -26,6 +27,9 @@ def localize_cmd(
     gt: Optional[Path] = typer.Option(None, "--gt", help="Ground truth to evaluate against (COLMAP, hloc, "
                                                          "transforms.json)."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Write per-query pictures (see refine --viz)."),
+    oracle_matches: bool = typer.Option(False, "--oracle-matches", help="Matches made from the --gt poses instead "
+                                        "of the network (checks the rest of the chain; needs no model)."),
+    max_image_pixels: int = MaxPixelsOpt,
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
     debug: bool = DebugOpt,
 ):
@@ -41,8 +45,12 @@ def localize_cmd(
 
     if (query is None) == (queries is None):
         raise InputError("give exactly one of --query IMG or --queries LIST --images DIR")
+    if oracle_matches and gt is None:
+        raise InputError("--oracle-matches needs --gt (the poses the matches are made from)")
+    if model is None and not oracle_matches:
+        raise InputError("give --model CKPT (or --oracle-matches with --gt)")
     if query is not None:
-        cam, warning = single_query_camera(query, camera)
+        cam, warning = single_query_camera(query, camera, max_image_pixels)
         if warning and not quiet:
             warn(warning)
         qdict, folder = {query.name: cam}, query.parent
@@ -50,9 +58,17 @@ def localize_cmd(
         if images is None:
             raise InputError("--queries needs --images DIR")
         qdict, folder = read_queries(queries), images
-    cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, device=device)
-    paths = localize.run(cfg, scene, qdict, folder, model, output, shard=match.parse_shard(shard),
-                         overwrite=overwrite, viz_dir=viz)
+    cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, device=device,
+                                  max_image_pixels=max_image_pixels)
+    oracle_gt = None
+    if oracle_matches:
+        from stages import evaluate
+
+        oracle_gt = evaluate.load_gt(gt)
+        if not quiet:
+            warn("ORACLE MATCHES: the 3D-2D matches are made from the --gt poses, not by the network")
+    paths = localize.run(cfg, scene, qdict, folder, None if oracle_matches else model, output,
+                         shard=match.parse_shard(shard), overwrite=overwrite, viz_dir=viz, oracle_gt=oracle_gt)
     final = paths.get("refined", paths["poses"])
     res, first = pnp.read_results(final), pnp.read_results(paths["poses"])
     summary = {"poses_txt": str(paths["poses_txt"]), "artifacts": {k: str(v) for k, v in paths.items()},

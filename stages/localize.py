@@ -4,6 +4,8 @@ OUT_DIR so that a rerun (or a killed run) continues where it stopped:
   OUT_DIR/scene.h5, scene_feats.h5, matches.h5, poses.h5 (+ poses_pnp.txt), refined.h5, poses.txt
 
 With ``shard = (K, N)`` the per-query artifacts get a ``.K-of-N`` suffix; ``merge`` joins the shards.
+With ``oracle_gt`` (ground-truth poses) the matches are made from the ground truth instead of the network
+(:mod:`stages.oracle`): no model is needed, which checks the rest of the chain, and its resume, for real.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from .errors import InputError
+from .images import DEFAULT_MAX_PIXELS
 
 
 @dataclass(frozen=True)
@@ -21,44 +24,74 @@ class LocalizeConfig:
     refine_max_error: float = 4.0
     threshold: float | None = None
     device: str = "auto"
+    max_image_pixels: int = DEFAULT_MAX_PIXELS
 
 
-def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path,
+def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path | None,
         out_dir: str | Path, shard: tuple[int, int] | None = None, overwrite: bool = False,
-        progress: Callable[[str, int, int], None] | None = None, viz_dir: str | Path | None = None) -> dict[str, Path]:
-    from . import encode_scene, match, pnp, prep_gs, refine
+        progress: Callable[[str, int, int], None] | None = None, viz_dir: str | Path | None = None,
+        oracle_gt: dict | None = None) -> dict[str, Path]:
+    from . import pnp, refine
     from .gaussians import resolve_scene_path
-    from .nets.weights import checkpoint_paths
-    import json
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sfx = "" if shard is None else f".{shard[0]}-of-{shard[1]}"
     src = resolve_scene_path(scene)
-    weights, cfg_path = checkpoint_paths(model)
-    if not cfg_path.is_file():
-        raise InputError("model checkpoint file not found (expected NAME.safetensors with NAME.json)", cfg_path)
-    mcfg = json.loads(cfg_path.read_text())["model"]
-    p = {}
     step = (lambda name: (lambda d, n: progress(name, d, n))) if progress else (lambda name: None)
-    p["scene"] = prep_gs.run(prep_gs.PrepConfig(min_opacity=mcfg["min_opacity"]), src, out / "scene.h5",
-                             overwrite=overwrite)
-    p["scene_features"] = encode_scene.run(encode_scene.EncodeConfig(device=cfg.device), p["scene"], model,
-                                           out / "scene_feats.h5", overwrite=overwrite)
-    p["matches"] = match.run(match.MatchConfig(threshold=cfg.threshold, device=cfg.device), p["scene_features"],
-                             queries, images, model, out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard,
-                             progress=step("matching"))
+    if oracle_gt is not None:
+        p = _oracle_matches(src, queries, oracle_gt, out, sfx, shard, overwrite)
+    elif model is None:
+        raise InputError("localize needs --model CKPT (or --oracle-matches with --gt)")
+    else:
+        p = _network_matches(cfg, src, queries, images, model, out, sfx, shard, overwrite, step("matching"))
     p["poses"] = pnp.run(pnp.PnPConfig(max_error=cfg.pnp_max_error), p["matches"], out / f"poses{sfx}.h5",
                          out / f"poses_pnp{sfx}.txt", overwrite=overwrite, progress=step("pnp"))
     final = out / f"poses{sfx}.txt"
     if cfg.refine_iterations > 0:
-        p["refined"] = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations,
-                                                      max_error=cfg.refine_max_error), p["poses"], src, images,
+        p["refined"] = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations, max_error=cfg.refine_max_error,
+                                                      max_image_pixels=cfg.max_image_pixels), p["poses"], src, images,
                                   out / f"refined{sfx}.h5", poses_txt=final, overwrite=overwrite,
                                   progress=step("refining"), viz_dir=viz_dir)
     else:
         pnp.write_poses_txt(p["poses"], final)
     p["poses_txt"] = final
+    return p
+
+
+def _network_matches(cfg: LocalizeConfig, src: Path, queries: dict, images: str | Path, model: str | Path,
+                     out: Path, sfx: str, shard, overwrite: bool, progress) -> dict[str, Path]:
+    """prep-gs (with the model's opacity filter), encode-scene and match."""
+    from . import encode_scene, match, prep_gs
+    from .nets.weights import read_model_json
+
+    mcfg = read_model_json(model)
+    p = {"scene": prep_gs.run(prep_gs.PrepConfig(min_opacity=mcfg.get("min_opacity", 0.9)), src, out / "scene.h5",
+                              overwrite=overwrite)}
+    p["scene_features"] = encode_scene.run(encode_scene.EncodeConfig(device=cfg.device), p["scene"], model,
+                                           out / "scene_feats.h5", overwrite=overwrite)
+    p["matches"] = match.run(match.MatchConfig(threshold=cfg.threshold, device=cfg.device,
+                                               max_image_pixels=cfg.max_image_pixels), p["scene_features"],
+                             queries, images, model, out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard,
+                             progress=progress)
+    return p
+
+
+def _oracle_matches(src: Path, queries: dict, gt: dict, out: Path, sfx: str, shard, overwrite: bool,
+                    ) -> dict[str, Path]:
+    """prep-gs (default filter) and matches made from the ground-truth poses (labelled as oracle)."""
+    from . import prep_gs
+    from .match import select_shard
+    from .oracle import oracle_matches
+
+    names = select_shard(list(queries), shard)
+    missing = [n for n in names if n not in gt]
+    if missing:
+        raise InputError(f"--oracle-matches: no ground-truth pose for query {missing[0]!r} "
+                         f"({len(missing)} of {len(names)} missing)")
+    p = {"scene": prep_gs.run(prep_gs.PrepConfig(), src, out / "scene.h5", overwrite=overwrite)}
+    p["matches"] = oracle_matches(p["scene"], {n: queries[n] for n in names}, gt, out / f"matches{sfx}.h5",
+                                  overwrite=overwrite)
     return p
 
 

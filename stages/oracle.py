@@ -4,13 +4,21 @@
 
 Scene Gaussians are projected with the true pose; those hidden behind a surface (camera z more than 5%
 beyond the z-depth rendered at that pose) are dropped; ``noise_px`` Gaussian pixel noise and an
-``outlier_fraction`` of random image positions are added so that RANSAC has something to do.
+``outlier_fraction`` of random image positions are added so that RANSAC has something to do. The noise of
+each query is drawn from a generator seeded by (seed, query name), not from one shared stream: a resumed run
+skips the queries it holds and must still draw, for the others, what an unbroken run draws.
 """
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
+
+
+def query_rng(seed: int, name: str) -> np.random.Generator:
+    """A generator that depends only on the seed and the query's name (not on which queries ran before)."""
+    return np.random.default_rng([seed, int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "little")])
 
 
 def oracle_matches(scene_h5: str | Path, queries: dict, gt: dict, output: str | Path, max_matches: int = 2000,
@@ -22,7 +30,6 @@ def oracle_matches(scene_h5: str | Path, queries: dict, gt: dict, output: str | 
     from .raster import render
 
     g, meta = load_scene(scene_h5)
-    rng = np.random.default_rng(seed)
     cfg = {"oracle": True, "max_matches": max_matches, "noise_px": noise_px, "outlier_fraction": outlier_fraction,
            "seed": seed}
     with BatchWriter(output, "matches", config=cfg, inputs={"scene": {"scene_id": meta["scene_id"]}},
@@ -31,6 +38,7 @@ def oracle_matches(scene_h5: str | Path, queries: dict, gt: dict, output: str | 
             if name in w.done:
                 continue
             cam, M = queries[name], np.asarray(gt[name], np.float64)[:3]
+            rng = query_rng(seed, name)
             depth = render(g, cam, M).depth_HW
             Xc = g.means_N3.astype(np.float64) @ M[:, :3].T + M[:, 3]
             front = Xc[:, 2] > 0.05
