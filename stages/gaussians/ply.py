@@ -198,13 +198,17 @@ class VertexTable:
         an ASCII or big-endian header would otherwise be a MemoryError (or minutes of work)."""
         h, size = self.header, self.path.stat().st_size
         body = size - h.header_size
-        least = 0  # bytes the declared rows need at the very least
+        fixed = h.format != "ascii" and all(t != "list" for e in h.elements for _, t in e.properties)
+        least = 0  # bytes the declared rows need at the very least (exactly, for fixed-size binary rows)
         for el in h.elements:
             if h.format == "ascii":  # a value is one character and a separator
                 per_row = 2 * max(len(el.properties), 1)
             else:
                 per_row = sum(1 if t == "list" else np.dtype(t).itemsize for _, t in el.properties)
             least += el.count * per_row
+        if fixed and size >= least > body:
+            raise InputError(f"truncated body: the header declares rows of {least:,} bytes but the file holds "
+                             f"{body:,} bytes after the header", self.path)
         if least > body:
             counts = ", ".join(f"{e.name} {e.count:,}" for e in h.elements)
             raise InputError(f"element counts ({counts}) are impossible for a file of {size:,} bytes "
