@@ -32,10 +32,13 @@ def rotmat_from_wxyz(q) -> np.ndarray:
 
 def canonical_wxyz(q) -> np.ndarray:
     """The one sign of a quaternion that text files write: w > 0, or, for a half turn (w = 0), the first
-    non-zero component positive; so that every path to the same rotation prints the same numbers."""
+    non-zero component positive (below 1e-12 counts as zero); so that every path to the same rotation prints
+    the same numbers."""
     q = np.asarray(q, np.float64)
-    nz = np.flatnonzero(q)
-    q = -q if len(nz) and q[nz[0]] < 0 else q
+    big = np.flatnonzero(np.abs(q) > 1e-12)  # w = 1e-72 from one path and 0 from another are both "zero"
+    q = -q if len(big) and q[big[0]] < 0 else q.copy()
+    if abs(q[0]) <= 1e-12:
+        q[0] = 0.0  # a half turn prints w = 0 from every path (a change of at most 2e-12 rad), and w >= 0 holds
     return q + 0.0  # no negative zeros in the text either
 
 
