@@ -127,6 +127,7 @@ from . import cmd_demo  # noqa: E402,F401  demo
 from . import cmd_train  # noqa: E402,F401  train
 from . import cmd_synth  # noqa: E402,F401  synth
 from . import cmd_render  # noqa: E402,F401  render
+from . import cmd_dataset  # noqa: E402,F401  dataset 7scenes|cambridge|scannetpp
 
 
 def main() -> None:

@@ -100,3 +100,62 @@ def scaled_camera(cam, new_width: int, new_height: int):
     params[c_idx[0]] *= sx
     params[c_idx[1]] *= sy
     return make_camera(model, new_width, new_height, params)
+
+
+def project(cam, cam_from_world, points_N3) -> tuple[np.ndarray, np.ndarray]:
+    """World points -> (pixel coordinates (N, 2) through the camera model, distortion included; in-front
+    mask (N,)). Points behind the camera get NaN coordinates."""
+    M = np.asarray(cam_from_world, np.float64)[:3]
+    Xc = np.asarray(points_N3, np.float64) @ M[:, :3].T + M[:, 3]
+    front = Xc[:, 2] > 1e-9
+    uv = np.full((len(Xc), 2), np.nan)
+    if front.any():
+        uv[front] = np.asarray(cam.img_from_cam(np.ascontiguousarray(Xc[front])), np.float64)
+    return uv, front
+
+
+_BIN_CAMERA = np.dtype([("camera_id", "<i4"), ("model_id", "<i4"), ("width", "<u8"), ("height", "<u8")])
+
+
+def read_colmap_cameras(path) -> dict[int, "pycolmap.Camera"]:
+    """A COLMAP ``cameras.bin`` or ``cameras.txt`` on its own (pycolmap reads only whole models; datasets
+    such as LLFF ship cameras.bin without images.bin). -> {camera_id: camera}."""
+    import pycolmap
+
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such cameras file", path)
+    out = {}
+    if path.suffix == ".txt":
+        for num, line in enumerate(path.read_text().splitlines(), 1):
+            w = line.split()
+            if not w or w[0].startswith("#"):
+                continue
+            try:
+                cam = parse_camera(w[1:])
+                cam.camera_id = int(w[0])
+            except (InputError, ValueError) as e:
+                raise InputError(f"line {num}: {e}", path) from None
+            out[cam.camera_id] = cam
+        return out
+    data = path.read_bytes()
+    try:
+        (n,) = np.frombuffer(data, "<u8", 1, 0)
+        off = 8
+        for _ in range(int(n)):
+            head = np.frombuffer(data, _BIN_CAMERA, 1, off)[0]
+            off += _BIN_CAMERA.itemsize
+            model = pycolmap.CameraModelId(int(head["model_id"])).name
+            k = len(model_param_names()[model])
+            params = np.frombuffer(data, "<f8", k, off)
+            off += 8 * k
+            cam = make_camera(model, int(head["width"]), int(head["height"]), params)
+            cam.camera_id = int(head["camera_id"])
+            out[cam.camera_id] = cam
+    except (ValueError, IndexError, KeyError) as e:
+        raise InputError(f"not a COLMAP cameras.bin ({e})", path) from None
+    if off != len(data):
+        raise InputError(f"{len(data) - off} bytes after the last camera: not a COLMAP cameras.bin", path)
+    return out
