@@ -96,3 +96,5 @@ def train_cmd(
         err.print(f"{result['stopped']}: epoch {tr.epoch}, step {tr.global_step}; checkpoints in {output}")
     if json_out and rank == 0:
         print_json(result)
+    if result["stopped"].startswith("signal"):  # stopped by SIGINT/SIGTERM with a checkpoint: 128 + signal
+        raise typer.Exit(128 + int(result["stopped"].split()[1]))

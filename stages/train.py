@@ -408,7 +408,24 @@ class Trainer:
             f.write(json.dumps(_json_safe(record)) + "\n")
 
     def fit(self, max_minutes: float | None = None, on_step: Callable[[dict], None] | None = None) -> dict:
-        """Train until ``epochs`` are done or ``max_minutes`` pass (then checkpoint and return)."""
+        """Train until ``epochs`` are done or ``max_minutes`` pass (then checkpoint and return). SIGINT or
+        SIGTERM (Ctrl-C, ``kill``, a cluster's preemption) stop after the current step with a checkpoint, so
+        that ``--resume`` continues exactly; a second signal interrupts at once."""
+        stop = _StopOnSignal()
+        with stop:
+            return self._fit(max_minutes, on_step, stop)
+
+    def _stop_requested(self, stop: "_StopOnSignal") -> bool:
+        if self.world == 1:
+            return stop.signum is not None
+        import torch
+        import torch.distributed as dist
+
+        flag = torch.tensor([0.0 if stop.signum is None else 1.0], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)  # every rank stops at the same step
+        return bool(flag.item())
+
+    def _fit(self, max_minutes, on_step, stop) -> dict:
         t0 = time.monotonic()
         seconds0 = self.train_seconds
         last = {}
@@ -430,6 +447,9 @@ class Trainer:
                 if max_minutes is not None and time.monotonic() - t0 > 60 * max_minutes:
                     self.save()
                     return {"stopped": "time budget", **last}
+                if self._stop_requested(stop):
+                    self.save()
+                    return {"stopped": f"signal {stop.signum}", **last}
             val = self.validate() if self.rank == 0 else {"recall_5cm_5deg": 0.0}
             if self.world > 1:
                 import torch.distributed as dist
@@ -450,3 +470,33 @@ class Trainer:
             self.save()
             last = {"val": val}
         return {"stopped": "done", **last}
+
+
+class _StopOnSignal:
+    """While active (main thread only), SIGINT/SIGTERM set ``signum`` instead of killing; a second one raises
+    KeyboardInterrupt."""
+
+    def __init__(self):
+        self.signum = None
+        self._old = {}
+
+    def _handler(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+        return False

@@ -137,3 +137,38 @@ def test_ddp_two_cpu_processes_end_with_identical_weights(tiny_synth, tmp_path):
     assert all(torch.equal(first[k], a[k]) for k in a)  # rank 0's checkpoint is the shared state
     lines = (run / "metrics.jsonl").read_text().splitlines()
     assert sum('"loss"' in x for x in lines) == 2  # only rank 0 writes
+
+
+def test_signal_stops_after_a_step_with_a_checkpoint(tmp_path):
+    """SIGTERM during `gsvisloc train` ends after the current step: exit 143, a checkpoint at exactly the last
+    logged step (so --resume repeats nothing), and --resume then continues from there."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from stages import synth
+
+    scene = tmp_path / "scene"
+    synth.run(synth.preset("tiny"), scene)
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "gsvisloc_cli", "train", "--scenes", str(scene), "-o", str(run), "--epochs", "50",
+           "--image-size", "160x120", "--json", "-q"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = run / "metrics.jsonl"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and (not metrics.is_file() or len(metrics.read_text().splitlines()) < 2):
+        time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=240)
+    assert p.returncode == 143, err[-2000:]
+    result = json.loads(out)
+    assert result["stopped"] == "signal 15"
+    steps = [json.loads(line)["step"] for line in metrics.read_text().splitlines() if "loss" in line]
+    meta = json.loads((run / "last.json").read_text())["train"]
+    assert meta["global_step"] == steps[-1] == result["global_step"]
+    r = subprocess.run(cmd + ["--resume", "--minutes", "0.001"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    steps2 = [json.loads(line)["step"] for line in metrics.read_text().splitlines() if "loss" in line]
+    assert steps2[len(steps)] == steps[-1] + 1  # continued after the checkpoint, no step repeated
