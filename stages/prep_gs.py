@@ -22,7 +22,7 @@ import numpy as np
 from .artifacts import file_input, is_up_to_date, open_h5, read_meta, sha256_file, write_h5
 from .errors import InputError
 from .gaussians import Gaussians, VertexTable, read_splat, resolve_scene_path
-from .gaussians.model import MAX_LOG_SCALE, degenerate_raw, sigmoid  # noqa: F401  (MAX_LOG_SCALE: API)
+from .gaussians.model import MAX_LOG_SCALE, MIN_QUAT_NORM, degenerate_raw, sigmoid
 
 HIST_BINS = 10
 
@@ -32,7 +32,7 @@ class PrepConfig:
     min_opacity: float = 0.9
     max_gaussians: int = 100_000  # 0: keep every Gaussian that passes the filter
     seed: int = 0
-    chunk_rows: int = 1 << 18
+    chunk_rows: int = 1 << 12  # 1 MB of a SH-3 body: the column checks run in cache
 
     def __post_init__(self):
         if not 0.0 <= self.min_opacity <= 1.0:
@@ -49,21 +49,35 @@ class PrepConfig:
 
 
 def _scan_ply(table: VertexTable, cfg: PrepConfig, progress) -> tuple[np.ndarray, np.ndarray]:
-    """One pass over the body: (finite mask (N,), activated opacity (N,))."""
-    op_col = table.layout.used.index("opacity")
-    finite = np.empty(table.count, bool)
+    """One pass over the body: (usable mask (N,): finite and not degenerate, activated opacity (N,)).
+
+    Chunks are small enough (cfg.chunk_rows) to stay in cache, so the column checks after the row-sum pass
+    read no memory again."""
+    used = table.layout.used
+    op_col, s0, r0 = used.index("opacity"), used.index("scale_0"), used.index("rot_0")  # scale_0..2, rot_0..3 adjacent
+    usable = np.empty(table.count, bool)
     opacity = np.empty(table.count, np.float32)
+    ones = None
+    min_q2 = np.float32(MIN_QUAT_NORM) ** 2
     for start in range(0, table.count, cfg.chunk_rows):
         stop = min(start + cfg.chunk_rows, table.count)
         block = table.block(slice(start, stop))  # (n, U)
+        if ones is None:
+            ones = np.ones(block.shape[1], np.float32)
         # a row sum is finite iff every entry is (inf, nan, inf - inf propagate); one gemv instead of an
         # isfinite pass: 8x faster. Only sums of entries near 1e38 could overflow: those rows are broken anyway.
-        row_sum = block @ np.ones(block.shape[1], np.float32)  # (n,)
-        finite[start:stop] = np.isfinite(row_sum)
+        ok = np.isfinite(block @ ones)
+        # degenerate rows (degenerate_raw's test) with 1-D column operations: reductions along a row of 3 or 4
+        # values cost numpy more than the whole gemv
+        with np.errstate(invalid="ignore", over="ignore"):
+            big = np.maximum(np.maximum(np.abs(block[:, s0]), np.abs(block[:, s0 + 1])), np.abs(block[:, s0 + 2]))
+            q = [block[:, r0 + k] for k in range(4)]
+            ok &= (big <= MAX_LOG_SCALE) & (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] >= min_q2)
+        usable[start:stop] = ok
         opacity[start:stop] = sigmoid(block[:, op_col])
         if progress:
             progress(stop, table.count)
-    return finite, opacity
+    return usable, opacity
 
 
 def _splat_degenerate(g: Gaussians, rows: np.ndarray) -> np.ndarray:
@@ -113,15 +127,8 @@ def prepare(config: PrepConfig, scene: str | Path, progress: Callable[[int, int]
         rows, counts = _select(raw_ok, g.opacities_N, config, path, lambda r: _splat_degenerate(g, r))
         return g.subset(rows), counts, path
     table = VertexTable(path)
-    finite, opacity = _scan_ply(table, config, progress)
-    s0 = table.layout.used.index("scale_0")  # scale_0..2 and rot_0..3 are adjacent in layout.used
-    r0 = table.layout.used.index("rot_0")
-
-    def degenerate(rows: np.ndarray) -> np.ndarray:
-        block = table.block(rows)
-        return degenerate_raw(block[:, s0:s0 + 3], block[:, r0:r0 + 4])
-
-    rows, counts = _select(finite, opacity, config, path, degenerate)
+    usable, opacity = _scan_ply(table, config, progress)
+    rows, counts = _select(usable, opacity, config, path)
     g = table.gaussians(table.block(rows), rows)
     if g.notes:
         counts["notes"] = g.notes
