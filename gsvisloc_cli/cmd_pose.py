@@ -83,7 +83,10 @@ def refine_cmd(
     queries: Optional[Path] = typer.Option(None, "--queries", help="hloc query list with the cameras."),
     poses_txt: Optional[Path] = typer.Option(None, "--poses-txt", help="hloc poses file (default: OUTPUT with .txt)."),
     iterations: int = typer.Option(3, help="Render-match-PnP iterations (paper: 3)."),
-    matcher: str = typer.Option("sift", help="2D-2D matcher between query and render."),
+    matcher: str = typer.Option("sift", help="2D-2D matcher between query and render: sift, or loftr (kornia; "
+                                              "needs --matcher-weights)."),
+    matcher_weights: Optional[str] = typer.Option(None, "--matcher-weights", help="loftr: a local .safetensors "
+                                                  "file of kornia's LoFTR weights (see stages/matchers/loftr.py)."),
     max_error: float = typer.Option(4.0, help="PnP inlier threshold in original-image pixels."),
     min_inliers: int = typer.Option(20, help="An iteration with fewer inliers keeps the previous pose."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Write per query: matches coloured by reprojection "
@@ -96,8 +99,8 @@ def refine_cmd(
 
     from .console import err, kv_table, print_json, progress_bar
 
-    cfg = refine.RefineConfig(iterations=iterations, matcher=matcher, max_error=max_error, min_inliers=min_inliers,
-                              max_image_pixels=max_image_pixels)
+    cfg = refine.RefineConfig(iterations=iterations, matcher=matcher, matcher_weights=matcher_weights,
+                              max_error=max_error, min_inliers=min_inliers, max_image_pixels=max_image_pixels)
     with progress_bar("refining poses", enabled=not quiet) as update:
         path = refine.run(cfg, poses, scene, images, output, queries, poses_txt, overwrite=overwrite, progress=update,
                           viz_dir=viz)

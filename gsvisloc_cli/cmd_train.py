@@ -35,6 +35,8 @@ def train_cmd(
     no_align: bool = typer.Option(False, "--no-align", help="Ablation: no 3D-2D alignment (attention) module; "
                                                             "dual-softmax straight on the encoder outputs."),
     minutes: Optional[float] = typer.Option(None, help="Stop (with a checkpoint) after this many minutes."),
+    snapshot_minutes: Optional[float] = typer.Option(None, help="Keep the weights every this many training "
+                                                     "minutes in RUN/snapshots/ (for a learning curve)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
@@ -83,7 +85,7 @@ def train_cmd(
             prog.update(task, completed=rec["step"],
                         description=f"epoch {rec['epoch']} loss {rec['loss']:.3f} (c {rec['loss_c']:.3f} f {rec['loss_f']:.3f})")
 
-        result = tr.fit(max_minutes=minutes, on_step=on_step)
+        result = tr.fit(max_minutes=minutes, on_step=on_step, snapshot_minutes=snapshot_minutes)
     result.update(run_dir=str(output), epoch=tr.epoch, global_step=tr.global_step, best_recall_5cm_5deg=tr.best,
                   world_size=world)
     import os

@@ -16,6 +16,18 @@ def parser(doc: str) -> argparse.ArgumentParser:
     return p
 
 
+def add_scene_args(p: argparse.ArgumentParser, split: str = "") -> None:
+    """--scenes/--scene-list (or --{split}/--{split}-list)."""
+    name = split or "scenes"
+    p.add_argument(f"--{name}", type=Path, nargs="*", help=f"{split or 'Scene'} folders (gsvisloc dataset output "
+                                                          "+ scene.ply).")
+    p.add_argument(f"--{split or 'scene'}-list", type=Path, help="A file listing such folders, one per line.")
+
+
+def scenes_of(a: argparse.Namespace, split: str = "") -> list[Path]:
+    return scenes(getattr(a, split or "scenes"), getattr(a, f"{split or 'scene'}_list"))
+
+
 def scenes(values: list[Path] | None, list_file: Path | None) -> list[Path]:
     from stages.protocols import read_scene_list
 

@@ -6,22 +6,19 @@
     python3 scripts/protocol_cross.py --train-list train.txt --val-list val.txt --test-list test.txt \
         --out runs/table4 --train-args "--preset paper --epochs 20"
 
-Coarse-only unless --train-args has --fine. Resumable. Writes OUT/cross_scene.{md,json}.
+Coarse-only (--coarse-only) unless --train-args has --fine/--no-fine/--coarse-only. Resumable. Writes OUT/cross_scene.{md,json}.
 """
-from pathlib import Path
-
 import _protocol_args as A
 
 
 def run():
     p = A.parser(__doc__)
     for split in ("train", "val", "test"):
-        p.add_argument(f"--{split}", type=Path, nargs="*", help=f"{split} scene folders.")
-        p.add_argument(f"--{split}-list", type=Path, help=f"A file listing the {split} scene folders.")
+        A.add_scene_args(p, split)
     a = p.parse_args()
     from stages.protocols import cross_scene
 
-    tr, va, te = (A.scenes(getattr(a, s), getattr(a, f"{s}_list")) for s in ("train", "val", "test"))
+    tr, va, te = (A.scenes_of(a, s) for s in ("train", "val", "test"))
     if not tr or not va or not te:
         p.error("give train, val and test scenes (--train/--train-list, ...)")
     cross_scene(tr, va, te, a.out, A.split(a.train_args), A.split(a.localize_args))

@@ -6,19 +6,16 @@
 
 Resumable: rerun the same command to continue. Writes OUT/single_scene.{md,json}.
 """
-from pathlib import Path
-
 import _protocol_args as A
 
 
 def run():
     p = A.parser(__doc__)
-    p.add_argument("--scenes", type=Path, nargs="*", help="Scene folders (gsvisloc dataset output + scene.ply).")
-    p.add_argument("--scene-list", type=Path, help="A file listing scene folders, one per line.")
+    A.add_scene_args(p)
     a = p.parse_args()
     from stages.protocols import single_scene
 
-    scenes = A.scenes(a.scenes, a.scene_list)
+    scenes = A.scenes_of(a)
     if not scenes:
         p.error("give --scenes or --scene-list")
     single_scene(scenes, a.out, A.split(a.train_args), A.split(a.localize_args))

@@ -120,6 +120,14 @@ def _finish(out: Path, name: str, title: str, results: dict, log) -> dict:
     return summary
 
 
+def _coarse_only(train_args: Sequence[str]) -> list[str]:
+    """The paper trains its multi- and cross-scene models without the fine level: a coarse-only model
+    (``--coarse-only``: no fine heads, matches at cell centres), unless the flags choose a fine setting."""
+    if any(a in ("--fine", "--no-fine", "--coarse-only") for a in train_args):
+        return list(train_args)
+    return ["--coarse-only", *train_args]
+
+
 def single_scene(scenes: Sequence[Path], out: Path, train_args: Sequence[str] = (),
                  localize_args: Sequence[str] = (), log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
@@ -133,10 +141,10 @@ def single_scene(scenes: Sequence[Path], out: Path, train_args: Sequence[str] = 
 
 def multi_scene(scenes: Sequence[Path], out: Path, train_args: Sequence[str] = (),
                 localize_args: Sequence[str] = (), log=print) -> dict:
-    """One model over every scene; coarse-only unless ``train_args`` says --fine (as the paper trains it)."""
+    """One model over every scene; coarse-only (as the paper trains it) unless ``train_args`` says otherwise."""
     out.mkdir(parents=True, exist_ok=True)
     scenes = [check_scene(Path(s)) for s in scenes]
-    args = list(train_args) if any(a in ("--fine", "--no-fine") for a in train_args) else ["--no-fine", *train_args]
+    args = _coarse_only(train_args)
     model = train(scenes, out / "multi", "multi", args, log=log)
     results = {s.name: localize(s, model, out / "multi" / "localize" / s.name, localize_args, log) for s in scenes}
     return _finish(out, "multi_scene", "Multi-scene model (paper Table 3)", results, log)
@@ -151,7 +159,7 @@ def cross_scene(train_scenes: Sequence[Path], val_scenes: Sequence[Path], test_s
     overlap = {s.resolve() for s in train_scenes} & {s.resolve() for s in test_scenes}
     if overlap:
         raise InputError(f"cross-scene test scenes must not be trained on: {', '.join(sorted(map(str, overlap)))}")
-    args = list(train_args) if any(a in ("--fine", "--no-fine") for a in train_args) else ["--no-fine", *train_args]
+    args = _coarse_only(train_args)
     model = train(train_scenes, out / "cross", "cross", args, test_scenes=[Path(s) for s in val_scenes], log=log)
     results = {s.name: localize(s, model, out / "cross" / "localize" / s.name, localize_args, log) for s in test_scenes}
     return _finish(out, "cross_scene", "Cross-scene generalization (paper Table 4)", results, log)

@@ -23,6 +23,7 @@ from .pnp import PnPConfig, PoseResult, solve
 class RefineConfig:
     iterations: int = 3
     matcher: str = "sift"
+    matcher_weights: str | None = None  # loftr: a local .safetensors file (recorded by sha256 in the inputs)
     max_error: float = 4.0        # PnP threshold in original-image pixels
     min_inliers: int = 20
     min_alpha: float = 0.5        # render pixels less opaque than this have no reliable depth
@@ -37,6 +38,7 @@ class RefineConfig:
     def to_json(self) -> dict:
         d = asdict(self)
         d.pop("max_image_pixels")  # does not change the result
+        d.pop("matcher_weights")   # a path: the file's sha256 is among the inputs
         return d
 
     def pnp(self) -> PnPConfig:
@@ -138,8 +140,10 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
         start = {n: (np.asarray(est[n].matrix()) if n in est else None, "" if n in est else "no input pose")
                  for n in qcams}
     g = load_gaussians(src)
-    matcher = get_matcher(config.matcher)
+    matcher = get_matcher(config.matcher, config.matcher_weights)
     inputs = {"poses": file_input(poses), "scene_ply": file_input(src, scene_id)}
+    if config.matcher_weights:
+        inputs["matcher_weights"] = file_input(Path(config.matcher_weights))
     with BatchWriter(output, "poses", config=config.to_json(), inputs=inputs, scene_id=scene_id,
                      overwrite=overwrite, flush_every=4) as writer:
         todo = [n for n in sorted(start) if n not in writer.done]

@@ -407,13 +407,24 @@ class Trainer:
         with open(self.run_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps(_json_safe(record)) + "\n")
 
-    def fit(self, max_minutes: float | None = None, on_step: Callable[[dict], None] | None = None) -> dict:
+    def snapshot(self) -> Path | None:
+        """Weights only, as ``snapshots/step{N}.safetensors`` (+ JSON with the training minutes): the points of
+        a learning curve (scripts/learning_curve.py)."""
+        if self.rank != 0:
+            return None
+        from .nets.weights import save_model
+
+        return save_model(self.model, self.run_dir / "snapshots" / f"step{self.global_step:06d}.safetensors", extra={
+            "train": {"global_step": self.global_step, "epoch": self.epoch, "train_seconds": self.train_seconds}})
+
+    def fit(self, max_minutes: float | None = None, on_step: Callable[[dict], None] | None = None,
+            snapshot_minutes: float | None = None) -> dict:
         """Train until ``epochs`` are done or ``max_minutes`` pass (then checkpoint and return). SIGINT or
         SIGTERM (Ctrl-C, ``kill``, a cluster's preemption) stop after the current step with a checkpoint, so
         that ``--resume`` continues exactly; a second signal interrupts at once."""
         stop = _StopOnSignal()
         with stop:
-            return self._fit(max_minutes, on_step, stop)
+            return self._fit(max_minutes, on_step, stop, snapshot_minutes)
 
     def _stop_requested(self, stop: "_StopOnSignal") -> bool:
         if self.world == 1:
@@ -425,10 +436,12 @@ class Trainer:
         dist.all_reduce(flag, op=dist.ReduceOp.MAX)  # every rank stops at the same step
         return bool(flag.item())
 
-    def _fit(self, max_minutes, on_step, stop) -> dict:
+    def _fit(self, max_minutes, on_step, stop, snapshot_minutes=None) -> dict:
         t0 = time.monotonic()
         seconds0 = self.train_seconds
         last = {}
+        next_snapshot = (math.floor(seconds0 / (60 * snapshot_minutes)) + 1) * 60 * snapshot_minutes \
+            if snapshot_minutes else math.inf
         while self.epoch < self.cfg.epochs:
             while self.step_in_epoch < self.steps_per_epoch:
                 ts = time.monotonic()
@@ -444,6 +457,9 @@ class Trainer:
                     on_step(rec)
                 if self.global_step % self.cfg.checkpoint_every == 0:
                     self.save()
+                if self.train_seconds >= next_snapshot:
+                    self.snapshot()
+                    next_snapshot += 60 * snapshot_minutes
                 if max_minutes is not None and time.monotonic() - t0 > 60 * max_minutes:
                     self.save()
                     return {"stopped": "time budget", **last}

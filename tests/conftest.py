@@ -40,3 +40,23 @@ def small_room(tmp_path_factory):
                        focal=262.5, max_track_points=500)
     synth.run(cfg, out)
     return out
+
+
+def _tiny_model_config():
+    from stages.nets.config import preset
+
+    return preset("cpu").with_(num_gaussians=2000, num_points=200, kp_dims=(32, 64, 64), kp_groups=4, coarse_dim=64,
+                               fine_dim=32, attn_pairs=1, image_width=160, image_height=120)
+
+
+TINY = _tiny_model_config()  # a model small enough to train a few steps in a test
+
+
+@pytest.fixture(scope="session")
+def tiny_synth(tmp_path_factory):
+    """`gsvisloc synth --tiny` (4 train + 2 test views at 160x120), made once per session; do not write into it."""
+    from stages import synth
+
+    out = tmp_path_factory.mktemp("tiny")
+    synth.run(synth.preset("tiny"), out)
+    return out

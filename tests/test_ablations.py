@@ -10,6 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from conftest import TINY
 from stages.errors import InputError
 from stages.gaussians import load_gaussians
 from stages.nets.config import PRESETS, ModelConfig, preset
@@ -20,17 +21,6 @@ from stages.nets.weights import load_model, save_model
 from stages.train import TrainConfig, Trainer, _trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = preset("cpu").with_(num_gaussians=2000, num_points=200, kp_dims=(32, 64, 64), kp_groups=4, coarse_dim=64,
-                           fine_dim=32, attn_pairs=1, image_width=160, image_height=120)
-
-
-@pytest.fixture(scope="module")
-def tiny_synth(tmp_path_factory):
-    from stages import synth
-
-    out = tmp_path_factory.mktemp("tiny")
-    synth.run(synth.preset("tiny"), out)
-    return out
 
 
 def make(cfg: ModelConfig) -> GSVisLoc:

@@ -307,8 +307,8 @@ def test_protocols_end_to_end(mini_layouts, tmp_path):
     # multi and cross: one training step each (--minutes 0 stops after the first step with a checkpoint)
     _protocol("protocol_multi.py", tmp_path / "t3", "--scenes", sv, cam, train="--epochs 1 --minutes 0")
     _check_table(tmp_path / "t3", "multi_scene", ["stairs", "ShopFacade"])
-    cfg = json.loads((tmp_path / "t3" / "multi" / "last.json").read_text())["train"]["config"]
-    assert cfg["mode"] == "multi" and cfg["fine"] is False
+    ckpt = json.loads((tmp_path / "t3" / "multi" / "last.json").read_text())
+    assert ckpt["train"]["config"]["mode"] == "multi" and ckpt["model"]["fine_level"] is False  # coarse-only
     _protocol("protocol_cross.py", tmp_path / "t4", "--train", sv, "--val", cam, "--test", pp,
               train="--epochs 1 --minutes 0")
     _check_table(tmp_path / "t4", "cross_scene", ["0a5c013435"])

@@ -85,3 +85,49 @@ def test_refine_cli_keeps_failed_inputs_failed(small_room, tmp_path):
         for n in names[1:]:
             assert not bool(f[n]["success"][()]) and "no initial pose" in f[n].attrs["reason"]
             assert "cam_from_world" not in f[n]
+
+
+def test_loftr_matcher_from_local_weights(small_room, tmp_path):
+    """--matcher loftr loads kornia's LoFTR from a local safetensors file only; keypoints come back in the
+    original image's pixels (random weights: the matches are not meaningful, their frame is)."""
+    pytest.importorskip("kornia")
+    import torch
+    from kornia.feature import LoFTR
+    from safetensors.torch import save_file
+
+    from stages.errors import InputError
+    from stages.matchers import get_matcher
+
+    torch.manual_seed(0)
+    path = tmp_path / "loftr.safetensors"
+    save_file({k: v.contiguous() for k, v in LoFTR(pretrained=None).state_dict().items()}, str(path))
+    rng = np.random.default_rng(0)
+    img = (rng.random((120, 200, 3)) * 255).astype(np.uint8)
+    match = get_matcher("loftr", str(path))
+    k0, k1 = match(img, img[:, ::-1].copy())
+    assert k0.shape == k1.shape and k0.shape[1] == 2 and k0.dtype == np.float32
+    if len(k0):
+        assert (k0 >= 0).all() and (k0[:, 0] <= 200).all() and (k0[:, 1] <= 120).all()
+    with pytest.raises(InputError, match="matcher-weights"):
+        get_matcher("loftr", None)
+    torch.save({"state_dict": {}}, tmp_path / "loftr.ckpt")
+    with pytest.raises(InputError, match="not safetensors"):
+        get_matcher("loftr", str(tmp_path / "loftr.ckpt"))
+    save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(InputError, match="not LoFTR weights"):
+        get_matcher("loftr", str(tmp_path / "other.safetensors"))
+    # through the command line: refine runs with it and records the weights file by its sha256
+    gt = read_poses(small_room / "gt_test.txt")
+    write_poses(tmp_path / "p.txt", dict(list(perturb(gt, 2.0, 1.0).items())[:1]))
+    r = runner.invoke(app, ["refine", str(tmp_path / "p.txt"), "--scene", str(small_room / "scene.ply"),
+                            "--images", str(small_room / "images"), "--queries",
+                            str(small_room / "queries_with_intrinsics.txt"), "-o", str(tmp_path / "r.h5"),
+                            "--iterations", "1", "--matcher", "loftr", "--matcher-weights", str(path), "-q"])
+    assert r.exit_code == 0, r.output
+    import json
+
+    from stages.artifacts import sha256_file
+
+    with h5py.File(tmp_path / "r.h5") as f:
+        assert json.loads(f.attrs["inputs"])["matcher_weights"]["sha256"] == sha256_file(path)
+        assert json.loads(f.attrs["config"])["matcher"] == "loftr"

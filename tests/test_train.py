@@ -5,22 +5,12 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import TINY
 from stages.data.gt import gt_matches
 from stages.nets.config import preset
 from stages.nets.losses import coarse_loss, fine_loss
 from stages.train import TrainConfig, Trainer
 
-TINY = preset("cpu").with_(num_gaussians=2000, num_points=200, kp_dims=(32, 64, 64), kp_groups=4, coarse_dim=64,
-                           fine_dim=32, attn_pairs=1, image_width=160, image_height=120)
-
-
-@pytest.fixture(scope="module")
-def tiny_synth(tmp_path_factory):
-    from stages import synth
-
-    out = tmp_path_factory.mktemp("tiny")
-    synth.run(synth.preset("tiny"), out)
-    return out
 
 
 def test_gt_matches_hand_built_scene():
@@ -139,7 +129,7 @@ def test_ddp_two_cpu_processes_end_with_identical_weights(tiny_synth, tmp_path):
     assert sum('"loss"' in x for x in lines) == 2  # only rank 0 writes
 
 
-def test_signal_stops_after_a_step_with_a_checkpoint(tmp_path):
+def test_signal_stops_after_a_step_with_a_checkpoint(tiny_synth, tmp_path):
     """SIGTERM during `gsvisloc train` ends after the current step: exit 143, a checkpoint at exactly the last
     logged step (so --resume repeats nothing), and --resume then continues from there."""
     import json
@@ -148,10 +138,7 @@ def test_signal_stops_after_a_step_with_a_checkpoint(tmp_path):
     import sys
     import time
 
-    from stages import synth
-
-    scene = tmp_path / "scene"
-    synth.run(synth.preset("tiny"), scene)
+    scene = tiny_synth
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "gsvisloc_cli", "train", "--scenes", str(scene), "-o", str(run), "--epochs", "50",
            "--image-size", "160x120", "--json", "-q"]
@@ -172,3 +159,29 @@ def test_signal_stops_after_a_step_with_a_checkpoint(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     steps2 = [json.loads(line)["step"] for line in metrics.read_text().splitlines() if "loss" in line]
     assert steps2[len(steps)] == steps[-1] + 1  # continued after the checkpoint, no step repeated
+
+
+def test_snapshots_and_learning_curve(tiny_synth, tmp_path):
+    """--snapshot-minutes keeps weights with their training minutes; scripts/learning_curve.py localizes the
+    test views with each and tabulates accuracy against minutes."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "gsvisloc_cli", "train", "--scenes", str(tiny_synth), "-o", str(run),
+                        "--epochs", "1", "--image-size", "160x120", "--snapshot-minutes", "0.0001", "-q"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    snaps = sorted((run / "snapshots").glob("step*.safetensors"))
+    assert len(snaps) == 4  # one per step: every step takes longer than 0.0001 minutes
+    minutes = [json.loads(s.with_suffix(".json").read_text())["train"]["train_seconds"] for s in snaps]
+    assert minutes == sorted(minutes) and minutes[0] > 0
+    script = Path(__file__).resolve().parents[1] / "scripts" / "learning_curve.py"
+    r = subprocess.run([sys.executable, str(script), str(run), "--scene", str(tiny_synth), "--out", str(tmp_path / "lc"),
+                        "--localize-args", "--threshold 0 --refine-iterations 0"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    points = json.loads((tmp_path / "lc" / "learning_curve.json").read_text())["points"]
+    assert [p["step"] for p in points] == [1, 2, 3, 4]  # last.safetensors is step 4, counted once
+    assert all("pnp" in p for p in points)

@@ -11,12 +11,20 @@ import numpy as np
 from ..errors import InputError
 
 Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-NAMES = ("sift",)
+NAMES = ("sift", "loftr")
 
 
-def get_matcher(name: str, **options) -> Matcher:
+def get_matcher(name: str, weights: str | None = None, device: str = "cpu") -> Matcher:
+    """``sift`` (OpenCV, no weights) or ``loftr`` (kornia, ``weights`` = a local .safetensors file). MASt3R is
+    not offered: its package is not on PyPI."""
     if name == "sift":
         from .sift import SiftMatcher
 
-        return SiftMatcher(**options)
-    raise InputError(f"unknown matcher {name!r}; available here: {', '.join(NAMES)}")
+        if weights:
+            raise InputError("the sift matcher takes no --matcher-weights")
+        return SiftMatcher()
+    if name == "loftr":
+        from .loftr import LoFTRMatcher
+
+        return LoFTRMatcher(weights=weights, device=device)
+    raise InputError(f"unknown matcher {name!r}; available: {', '.join(NAMES)}")

@@ -33,6 +33,21 @@ def sniff_weights(path: Path) -> None:
         raise InputError("not a safetensors file (no safetensors header)", path)
 
 
+def read_safetensors(path: str | Path) -> dict:
+    """Tensors of a safetensors file (e.g. third-party weights), after the same checks as a checkpoint."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("weights file not found", path)
+    sniff_weights(path)
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise InputError(f"not a safetensors file ({e})", path) from None
+
+
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
     """``x.safetensors`` or ``x.json`` or a folder holding ``model.safetensors`` -> (weights, config)."""
     p = Path(path)
