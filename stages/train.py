@@ -406,6 +406,29 @@ class Trainer:
 
         with open(self.run_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps(_json_safe(record)) + "\n")
+        self._log_tensorboard(record)
+
+    def _log_tensorboard(self, record: dict) -> None:
+        """The same numbers as TensorBoard scalars in RUN/tensorboard, when the tensorboard package is installed."""
+        if getattr(self, "_tb", None) is None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                self._tb = False
+                return
+            self._tb = SummaryWriter(str(self.run_dir / "tensorboard"))
+        if self._tb is False:
+            return
+        step = record.get("step", self.global_step)
+        for k in ("loss", "loss_c", "loss_f", "num_gt"):
+            if k in record:
+                self._tb.add_scalar(f"train/{k}", record[k], step)
+        for th, v in record.get("val", {}).items():
+            if isinstance(v, dict):
+                for k in ("median_t_cm", "median_r_deg", "recall_5cm_5deg", "recall_10cm_5deg"):
+                    if np.isfinite(v.get(k, np.nan)):
+                        self._tb.add_scalar(f"val_{th}/{k}", v[k], step)
+        self._tb.flush()
 
     def snapshot(self) -> Path | None:
         """Weights only, as ``snapshots/step{N}.safetensors`` (+ JSON with the training minutes): the points of

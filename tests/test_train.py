@@ -178,6 +178,15 @@ def test_snapshots_and_learning_curve(tiny_synth, tmp_path):
     assert len(snaps) == 4  # one per step: every step takes longer than 0.0001 minutes
     minutes = [json.loads(s.with_suffix(".json").read_text())["train"]["train_seconds"] for s in snaps]
     assert minutes == sorted(minutes) and minutes[0] > 0
+    try:  # TensorBoard scalars beside metrics.jsonl when the package is installed
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    except ImportError:
+        assert not (run / "tensorboard").exists()
+    else:
+        ea = EventAccumulator(str(run / "tensorboard"))
+        ea.Reload()
+        assert [e.step for e in ea.Scalars("train/loss")] == [1, 2, 3, 4]
+        assert "val_th0.0/recall_5cm_5deg" in ea.Tags()["scalars"]
     script = Path(__file__).resolve().parents[1] / "scripts" / "learning_curve.py"
     r = subprocess.run([sys.executable, str(script), str(run), "--scene", str(tiny_synth), "--out", str(tmp_path / "lc"),
                         "--localize-args", "--threshold 0 --refine-iterations 0"], capture_output=True, text=True)
