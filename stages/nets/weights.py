@@ -90,8 +90,6 @@ def read_model_json(path: str | Path) -> dict:
 def load_model(path: str | Path, device: str = "cpu"):
     """(model in eval mode, model_id = sha256 of the weights file). Config and weights must agree exactly."""
     import torch
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
 
     from ..artifacts import sha256_file
     from .model import GSVisLoc
@@ -109,10 +107,7 @@ def load_model(path: str | Path, device: str = "cpu"):
         cfg = ModelConfig.from_json(meta["model"])
     except (ValueError, KeyError, TypeError) as e:
         raise InputError(f"bad model config ({e})", cfg_path) from None
-    try:
-        state = load_file(str(weights))
-    except (SafetensorError, OSError) as e:
-        raise InputError(f"not a safetensors file ({e})", weights) from None
+    state = read_safetensors(weights)
     import warnings
 
     with warnings.catch_warnings():
