@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _protocol_args as A  # noqa: E402
+import _protocol_args as A
 
 
 def _checkpoints(run: Path, extra: list[Path]) -> list[tuple[float, int, Path]]:

@@ -171,6 +171,7 @@ class Trainer:
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         self.best = -1.0
         self.train_seconds = 0.0  # training wall time over every run of this folder (validation included)
+        self._tb = None  # TensorBoard writer: None until the first record, False when tensorboard is absent
 
     def _load(self, data):
         from .gaussians import load_gaussians
@@ -410,7 +411,7 @@ class Trainer:
 
     def _log_tensorboard(self, record: dict) -> None:
         """The same numbers as TensorBoard scalars in RUN/tensorboard, when the tensorboard package is installed."""
-        if getattr(self, "_tb", None) is None:
+        if self._tb is None:
             try:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
@@ -428,7 +429,8 @@ class Trainer:
                 for k in ("median_t_cm", "median_r_deg", "recall_5cm_5deg", "recall_10cm_5deg"):
                     if np.isfinite(v.get(k, np.nan)):
                         self._tb.add_scalar(f"val_{th}/{k}", v[k], step)
-        self._tb.flush()
+        if "val" in record:  # once per epoch; the writer flushes step records on its own schedule
+            self._tb.flush()
 
     def snapshot(self) -> Path | None:
         """Weights only, as ``snapshots/step{N}.safetensors`` (+ JSON with the training minutes): the points of
@@ -446,8 +448,12 @@ class Trainer:
         SIGTERM (Ctrl-C, ``kill``, a cluster's preemption) stop after the current step with a checkpoint, so
         that ``--resume`` continues exactly; a second signal interrupts at once."""
         stop = _StopOnSignal()
-        with stop:
-            return self._fit(max_minutes, on_step, stop, snapshot_minutes)
+        try:
+            with stop:
+                return self._fit(max_minutes, on_step, stop, snapshot_minutes)
+        finally:
+            if self._tb:
+                self._tb.flush()
 
     def _stop_requested(self, stop: "_StopOnSignal") -> bool:
         if self.world == 1:
