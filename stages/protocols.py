@@ -115,7 +115,9 @@ def table(results: dict[str, dict], title: str) -> tuple[str, dict]:
 def _finish(out: Path, name: str, title: str, results: dict, log) -> dict:
     md, summary = table(results, title)
     (out / f"{name}.md").write_text(md)
-    (out / f"{name}.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    from .evaluate import _json_safe
+
+    (out / f"{name}.json").write_text(json.dumps(_json_safe(summary), indent=2) + "\n")  # inf as "inf", as metrics.json
     log(md)
     return summary
 
