@@ -39,6 +39,8 @@ def train_cmd(
                                                      "minutes in RUN/snapshots/ (for a learning curve)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
+    init_from: Optional[Path] = typer.Option(None, "--init-from", help="Start from this model checkpoint's weights "
+                                             "(fine-tuning, e.g. from `gsvisloc_cli/weights/default.safetensors`)."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
     device: str = DeviceOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
@@ -60,17 +62,18 @@ def train_cmd(
     cfg = TrainConfig(preset=preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
                       image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
                       scene_encoder=scene_encoder, align=False if no_align else None,
-                      fine_level=False if coarse_only else None)
+                      fine_level=False if coarse_only else None,
+                      init_from=None if init_from is None else _sha256(init_from))
     if (output / "last.safetensors").exists() and not resume:
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
     rank, world = init_distributed(resolve_device(device))
     quiet = quiet or rank != 0  # under torchrun only rank 0 talks
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device),
+        tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device), init_from=init_from,
                      log=(lambda s: None) if quiet else (lambda s: err.print(s, soft_wrap=True)))
     for c in caught:
-        if not quiet and "random initialisation" in str(c.message):
+        if not quiet and init_from is None and "random initialisation" in str(c.message):
             warn(str(c.message))
     if resume and tr.resume():
         err.print(f"resumed at epoch {tr.epoch}, step {tr.global_step}") if not quiet else None
@@ -100,3 +103,14 @@ def train_cmd(
         print_json(result)
     if result["stopped"].startswith("signal"):  # stopped by SIGINT/SIGTERM with a checkpoint: 128 + signal
         raise typer.Exit(128 + int(result["stopped"].split()[1]))
+
+
+def _sha256(path: Path) -> str:
+    from stages.artifacts import sha256_file
+    from stages.errors import InputError
+    from stages.nets.weights import checkpoint_paths
+
+    weights, _ = checkpoint_paths(path)
+    if not weights.is_file():
+        raise InputError("--init-from: model checkpoint not found", weights)
+    return sha256_file(weights)

@@ -53,6 +53,7 @@ class TrainConfig:
     abs_tol_voxels: float = 1.0  # abs_tol in units of the encoder's last voxel size
     checkpoint_every: int = 50
     seed: int = 0
+    init_from: str | None = None  # sha256 of the model checkpoint the weights start from (None: random init)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -127,7 +128,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, scenes: list[str | Path], run_dir: str | Path,
                  test_scenes: list[str | Path] | None = None, backbone_weights: str | None = None,
                  device: str = "cpu", log: Callable[[str], None] = lambda s: None,
-                 model_config: "ModelConfig | None" = None):
+                 model_config: "ModelConfig | None" = None, init_from: str | Path | None = None):
         import torch
 
         from .data.scenes import load_scene_data
@@ -157,9 +158,14 @@ class Trainer:
         if not self.steps:
             raise InputError("the training scenes have no training views")
         self.rank, self.world = _dist_info()
-        self.steps_per_epoch = math.ceil(len(self.steps) / (cfg.batch_size * self.world))
+        self.steps_per_epoch = len(self._epoch_batches(0, this_rank=False)) if len(self.train_scenes) > 1 else \
+            math.ceil(len(self.steps) / (cfg.batch_size * self.world))
+        if len(self.train_scenes) > 1:
+            self.steps_per_epoch = math.ceil(self.steps_per_epoch / self.world)
         torch.manual_seed(cfg.seed)
         self.model = GSVisLoc(mcfg, backbone_weights=backbone_weights).to(device)
+        if init_from is not None:
+            self._init_weights(Path(init_from))
         if self.world > 1:  # every rank starts from rank 0's weights
             import torch.distributed as dist
 
@@ -172,6 +178,24 @@ class Trainer:
         self.best = -1.0
         self.train_seconds = 0.0  # training wall time over every run of this folder (validation included)
         self._tb = None  # TensorBoard writer: None until the first record, False when tensorboard is absent
+
+    def _init_weights(self, path: Path) -> None:
+        """Start from a trained model's weights (fine-tuning; a fresh optimizer). Its architecture must be the
+        run's: the same config apart from the input size, which no weight depends on."""
+        from .artifacts import sha256_file
+        from .nets.config import ModelConfig
+        from .nets.weights import checkpoint_paths, load_model, read_model_json
+
+        saved = ModelConfig.from_json(read_model_json(path))
+        size = dict(image_width=self.mcfg.image_width, image_height=self.mcfg.image_height)
+        if saved.with_(**size) != self.mcfg:
+            diff = sorted(k for k, v in saved.with_(**size).to_json().items() if self.mcfg.to_json().get(k) != v)
+            raise InputError(f"--init-from: the checkpoint's model differs from this run's ({', '.join(diff)})", path)
+        digest = sha256_file(checkpoint_paths(path)[0])
+        if self.cfg.init_from != digest:
+            raise InputError("--init-from: the config records another checkpoint", path)
+        model, _ = load_model(path, self.device)
+        self.model.load_state_dict(model.state_dict())
 
     def _load(self, data):
         from .gaussians import load_gaussians
@@ -245,12 +269,12 @@ class Trainer:
         from .nets.losses import coarse_loss, fine_loss
 
         self._train_mode()
-        order = self._epoch_order(epoch)
-        picks = [self.steps[i] for i in order[k * self.cfg.batch_size:(k + 1) * self.cfg.batch_size]]
+        batches = self._epoch_batches(epoch)
+        picks = [self.steps[i] for i in (batches[k] if k < len(batches) else [])]
         if not picks:  # the last step of an epoch may be empty on some ranks: take part in the all-reduce only
-            picks = [self.steps[order[0]]]
+            picks = [self.steps[batches[0][0]]]
         si = picks[0][0]
-        picks = [p for p in picks if p[0] == si]  # a step never mixes scenes
+        assert all(p[0] == si for p in picks)  # a step never mixes scenes (one scene encoding)
         s = self.train_scenes[si]
         rng = _rng(self.cfg.seed, epoch, k, 7)
         scene_in = self._scene_input(s, si, epoch)
@@ -300,14 +324,32 @@ class Trainer:
         return {"loss": float(loss.detach()), "loss_c": float(lc.detach()), "loss_f": float(lf.detach()), "num_gt": int(len(gb)),
                 "views": len(picks), "num_points": int(len(q_np))}
 
-    def _epoch_order(self, epoch: int) -> list[int]:
-        """This rank's share of the epoch's shuffled views (torch's DistributedSampler, seeded per run)."""
-        from torch.utils.data import DistributedSampler
+    def _epoch_batches(self, epoch: int, this_rank: bool = True) -> list[list[int]]:
+        """The epoch's steps, each a list of indices into ``self.steps`` from one scene (a step shares one scene
+        encoding), seeded per run and epoch.
 
-        sampler = DistributedSampler(range(len(self.steps)), num_replicas=self.world, rank=self.rank, shuffle=True,
-                                     seed=self.cfg.seed, drop_last=False)
-        sampler.set_epoch(epoch)
-        return list(sampler)
+        One scene: torch's DistributedSampler order, this rank's share cut into ``batch_size`` pieces. Several
+        scenes: each scene's views shuffled and cut into ``batch_size`` pieces (so every view is used each
+        epoch, in full batches but for one per scene), the pieces shuffled, rank r taking pieces r, r + N, ...
+        ``this_rank=False``: every rank's pieces (to count them).
+        """
+        bs = self.cfg.batch_size
+        if len(self.train_scenes) == 1:
+            from torch.utils.data import DistributedSampler
+
+            sampler = DistributedSampler(range(len(self.steps)), num_replicas=self.world, rank=self.rank,
+                                         shuffle=True, seed=self.cfg.seed, drop_last=False)
+            sampler.set_epoch(epoch)
+            order = list(sampler)
+            return [order[i:i + bs] for i in range(0, len(order), bs)]
+        rng = _rng(self.cfg.seed, epoch, 11)
+        first = np.cumsum([0] + [len(s.data.train) for s in self.train_scenes])
+        pieces = []
+        for si in range(len(self.train_scenes)):
+            idx = first[si] + rng.permutation(first[si + 1] - first[si])
+            pieces += [[int(i) for i in idx[j:j + bs]] for j in range(0, len(idx), bs)]
+        pieces = [pieces[i] for i in rng.permutation(len(pieces))]
+        return pieces[self.rank::self.world] if this_rank else pieces
 
     # ---------------------------------------------------------------- validation
     def validate(self) -> dict:

@@ -194,3 +194,49 @@ def test_snapshots_and_learning_curve(tiny_synth, tmp_path):
     points = json.loads((tmp_path / "lc" / "learning_curve.json").read_text())["points"]
     assert [p["step"] for p in points] == [1, 2, 3, 4]  # last.safetensors is step 4, counted once
     assert all("pnp" in p for p in points)
+
+
+def test_init_from_starts_at_the_checkpoints_weights(tiny_synth, tmp_path):
+    from stages.artifacts import sha256_file
+    from stages.errors import InputError
+
+    a = make_trainer(tiny_synth, tmp_path / "a", seed=1)
+    for k in range(2):
+        a.train_step(0, k)
+    ckpt = a.save()
+    digest = sha256_file(ckpt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        b = Trainer(TrainConfig(epochs=1, init_from=digest), [tiny_synth], tmp_path / "b", model_config=TINY,
+                    init_from=ckpt)
+        fresh = Trainer(TrainConfig(epochs=1), [tiny_synth], tmp_path / "c", model_config=TINY)
+    for (k, va), vb, vf in zip(a.model.state_dict().items(), b.model.state_dict().values(),
+                               fresh.model.state_dict().values()):
+        torch.testing.assert_close(va, vb, rtol=0, atol=0, msg=k)
+    assert any(not torch.equal(va, vf) for va, vf in zip(a.model.state_dict().values(), fresh.model.state_dict().values()))
+    assert b.opt.state_dict()["state"] == {}  # a fresh optimizer
+    with pytest.raises(InputError, match="another checkpoint"):  # the config must name this checkpoint
+        Trainer(TrainConfig(epochs=1, init_from="0" * 64), [tiny_synth], tmp_path / "d", model_config=TINY,
+                init_from=ckpt)
+    with pytest.raises(InputError, match="differs"):  # another architecture
+        Trainer(TrainConfig(epochs=1, init_from=digest), [tiny_synth], tmp_path / "e",
+                model_config=TINY.with_(coarse_dim=TINY.coarse_dim * 2), init_from=ckpt)
+
+
+def test_several_scenes_every_view_once_per_epoch_in_one_scene_batches(tiny_synth, tmp_path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = Trainer(TrainConfig(mode="multi", epochs=1, batch_size=3), [tiny_synth, tiny_synth], tmp_path / "r",
+                     model_config=TINY)
+    n = len(tr.steps)
+    assert n == 8  # 4 train views per scene
+    for epoch in (0, 1):
+        batches = tr._epoch_batches(epoch)
+        flat = sorted(i for b in batches for i in b)
+        assert flat == list(range(n))  # every view once
+        assert all(len({tr.steps[i][0] for i in b}) == 1 for b in batches)  # one scene per step
+        assert sorted(len(b) for b in batches) == [1, 1, 3, 3]
+    assert tr._epoch_batches(0) != tr._epoch_batches(1)  # reshuffled per epoch
+    assert tr.steps_per_epoch == 4
+    tr.rank, tr.world = 1, 2  # a second rank's share: every other piece
+    assert tr._epoch_batches(0) == tr._epoch_batches(0, this_rank=False)[1::2]
