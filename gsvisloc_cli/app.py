@@ -38,6 +38,21 @@ JsonOpt = typer.Option(False, "--json", help="Print a machine-readable summary o
 DebugOpt = typer.Option(False, "--debug", help="Show the traceback of an internal error.")
 OverwriteOpt = typer.Option(False, "--overwrite", help="Replace an existing output instead of skipping it.")
 DeviceOpt = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda.")
+
+
+def parse_image_size(text: str | None) -> tuple[int | None, int | None]:
+    """``--image-size WxH`` -> (W, H); None -> (None, None): the model's."""
+    if not text:
+        return None, None
+    from stages.errors import InputError
+
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--image-size {text!r}: expected WxH, e.g. 480x480") from None
+    return w, h
+
+
 MaxPixelsOpt = typer.Option(100_000_000, "--max-image-pixels", help="Refuse query images with more pixels than "
                                                                     "this (checked before decoding; 0: no limit).")
 

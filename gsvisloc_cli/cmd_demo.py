@@ -7,6 +7,7 @@ from typing import Optional
 import typer
 
 from .app import DebugOpt, JsonOpt, QuietOpt, app, guarded
+from .weights import resolve_model
 
 
 @app.command("demo")
@@ -24,17 +25,11 @@ def demo_cmd(
     from rich.table import Table
 
     from stages import demo
-    from stages.errors import InputError
 
     from .console import err, print_json
 
-    from .weights import default_model
-
-    if model is None and not oracle_matches:
-        model = default_model()
-        if model is None:
-            raise InputError("no trained model ships with this version yet: run `gsvisloc demo --oracle-matches` "
-                             "(pnp, refine and evaluate on ground-truth matches) or pass --model CKPT")
+    if not oracle_matches:
+        model = resolve_model(model)
     res = demo.run(work, model, oracle_matches, refine_iterations, log=(lambda s: None) if quiet else
                    (lambda s: err.print(s, soft_wrap=True)))
     if not quiet:

@@ -6,7 +6,8 @@ from typing import List, Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded
+from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size
+from .weights import resolve_model
 
 
 @app.command("localize")
@@ -19,10 +20,12 @@ def localize_cmd(
     queries: Optional[Path] = typer.Option(None, "--queries", help="hloc query list 'name MODEL W H params...'."),
     images: Optional[Path] = typer.Option(None, "--images", help="Folder the query names are relative to."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (NAME.safetensors + "
-                                                                     "NAME.json)."),
+                                                                     "NAME.json; default: the shipped model)."),
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (every stage's artifact, poses.txt)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations (0: PnP poses only)."),
     threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
+    image_size: Optional[str] = typer.Option(None, help="Network input WxH (default: the model's; e.g. 240x320 "
+                                                        "for portrait queries to a 320x240 model)."),
     shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
     gt: Optional[Path] = typer.Option(None, "--gt", help="Ground truth to evaluate against (COLMAP, hloc, "
                                                          "transforms.json)."),
@@ -47,8 +50,8 @@ def localize_cmd(
         raise InputError("give exactly one of --query IMG or --queries LIST --images DIR")
     if oracle_matches and gt is None:
         raise InputError("--oracle-matches needs --gt (the poses the matches are made from)")
-    if model is None and not oracle_matches:
-        raise InputError("give --model CKPT (or --oracle-matches with --gt)")
+    if not oracle_matches:
+        model = resolve_model(model)
     if query is not None:
         cam, warning = single_query_camera(query, camera, max_image_pixels)
         if warning and not quiet:
@@ -58,8 +61,9 @@ def localize_cmd(
         if images is None:
             raise InputError("--queries needs --images DIR")
         qdict, folder = read_queries(queries), images
-    cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, device=device,
-                                  max_image_pixels=max_image_pixels)
+    w, h = parse_image_size(image_size)
+    cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, image_width=w,
+                                  image_height=h, device=device, max_image_pixels=max_image_pixels)
     oracle_gt = None
     if oracle_matches:
         from stages import evaluate

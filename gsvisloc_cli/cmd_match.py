@@ -6,16 +6,18 @@ from typing import Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded
+from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size
+from .weights import resolve_model
 
-ModelOpt = typer.Option(..., "--model", "-m", help="Model checkpoint: NAME.safetensors with NAME.json beside it.")
+ModelOpt = typer.Option(None, "--model", "-m", help="Model checkpoint: NAME.safetensors with NAME.json beside it "
+                                                    "(default: the shipped model).")
 
 
 @app.command("encode-scene")
 @guarded("encode-scene")
 def encode_scene_cmd(
     scene: Path = typer.Argument(..., metavar="SCENE_H5", help="scene.h5 written by prep-gs."),
-    model: Path = ModelOpt,
+    model: Optional[Path] = ModelOpt,
     output: Path = typer.Option(..., "--output", "-o", help="The scene_feats.h5 to write."),
     seed: int = typer.Option(0, help="Seed of the subsample to the model's number of Gaussians."),
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
@@ -27,7 +29,7 @@ def encode_scene_cmd(
     from .console import err, kv_table, print_json
 
     existed = output.exists()
-    path = encode_scene.run(encode_scene.EncodeConfig(seed=seed, device=device), scene, model, output,
+    path = encode_scene.run(encode_scene.EncodeConfig(seed=seed, device=device), scene, resolve_model(model), output,
                             overwrite=overwrite)
     s = encode_scene.summary(path)
     s["skipped"] = existed and not overwrite
@@ -51,7 +53,7 @@ def match_cmd(
                                                                 "focal length, else a 60 degree field of view)."),
     queries: Optional[Path] = typer.Option(None, "--queries", help="hloc query list: 'name MODEL W H params...'."),
     images: Optional[Path] = typer.Option(None, "--images", help="Folder the query names are relative to."),
-    model: Path = ModelOpt,
+    model: Optional[Path] = ModelOpt,
     output: Path = typer.Option(..., "--output", "-o", help="The matches.h5 to write (resumable)."),
     threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
     image_size: Optional[str] = typer.Option(None, help="Network input WxH (default: the model's, e.g. 480x480)."),
@@ -81,16 +83,11 @@ def match_cmd(
         if camera:
             raise InputError("--camera is for --query; a query list carries its own cameras")
         qdict, folder = read_queries(queries), images
-    w = h = None
-    if image_size:
-        try:
-            w, h = (int(v) for v in image_size.lower().split("x"))
-        except ValueError:
-            raise InputError(f"--image-size {image_size!r}: expected WxH, e.g. 480x480") from None
+    w, h = parse_image_size(image_size)
     cfg = match.MatchConfig(threshold=threshold, image_width=w, image_height=h, device=device,
                             max_image_pixels=max_image_pixels)
     with progress_bar("matching queries", enabled=not quiet) as update:
-        path = match.run(cfg, scene, qdict, folder, model, output, overwrite=overwrite,
+        path = match.run(cfg, scene, qdict, folder, resolve_model(model), output, overwrite=overwrite,
                          shard=match.parse_shard(shard), progress=update)
     s = match.summary(path)
     if not quiet:

@@ -6,7 +6,7 @@ from typing import List, Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, QuietOpt, app, guarded
+from .app import DebugOpt, DeviceOpt, JsonOpt, QuietOpt, app, guarded, parse_image_size
 
 
 @app.command("train")
@@ -53,12 +53,7 @@ def train_cmd(
 
     from .console import err, print_json, warn
 
-    w = h = None
-    if image_size:
-        try:
-            w, h = (int(v) for v in image_size.lower().split("x"))
-        except ValueError:
-            raise InputError(f"--image-size {image_size!r}: expected WxH") from None
+    w, h = parse_image_size(image_size)
     cfg = TrainConfig(preset=preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
                       image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
                       scene_encoder=scene_encoder, align=False if no_align else None,

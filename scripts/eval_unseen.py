@@ -55,7 +55,7 @@ def run():
         r = results[s.name]
         print(f"{s.name}: " + ", ".join(f"{k} {v['median_t_cm']:.1f} cm/{v['median_r_deg']:.2f}° "
                                         f"{100 * v['recall']['5cm_5deg']:.0f}% <5cm,5°" for k, v in r.items()), flush=True)
-    md, summary = table(results, f"unseen scenes, model {model.name}")
+    md, summary = table(results, f"model {model.name}")
     pool = pooled(results)
     lines = [md, "| pooled over queries | n | median cm/° | 1 cm/1° | 5 cm/5° | 10 cm/10° | 50 cm/5° |",
              "|---|---|---|---|---|---|---|"]

@@ -23,6 +23,8 @@ class LocalizeConfig:
     pnp_max_error: float = 8.0
     refine_max_error: float = 4.0
     threshold: float | None = None
+    image_width: int | None = None   # network input (None: the model's)
+    image_height: int | None = None
     device: str = "auto"
     max_image_pixels: int = DEFAULT_MAX_PIXELS
 
@@ -70,7 +72,8 @@ def _network_matches(cfg: LocalizeConfig, src: Path, queries: dict, images: str 
                               overwrite=overwrite)}
     p["scene_features"] = encode_scene.run(encode_scene.EncodeConfig(device=cfg.device), p["scene"], model,
                                            out / "scene_feats.h5", overwrite=overwrite)
-    p["matches"] = match.run(match.MatchConfig(threshold=cfg.threshold, device=cfg.device,
+    p["matches"] = match.run(match.MatchConfig(threshold=cfg.threshold, image_width=cfg.image_width,
+                                               image_height=cfg.image_height, device=cfg.device,
                                                max_image_pixels=cfg.max_image_pixels), p["scene_features"],
                              queries, images, model, out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard,
                              progress=progress)

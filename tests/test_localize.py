@@ -53,7 +53,14 @@ def test_localize_sharded_then_merged(small_room, tiny_model, tmp_path):
     assert r.exit_code == 2 and "is in both" in r.stderr
 
 
-def test_demo_with_oracle_matches(tmp_path):
+@pytest.fixture(scope="module")
+def demo_work(tmp_path_factory):
+    """The demo's work folder: its scene is made by the first demo run and reused by the next."""
+    return tmp_path_factory.mktemp("demo")
+
+
+def test_demo_with_oracle_matches(demo_work):
+    tmp_path = demo_work
     r = runner.invoke(app, ["demo", "--oracle-matches", "--work", str(tmp_path), "--refine-iterations", "1",
                             "--json"])
     assert r.exit_code == 0, r.output
@@ -65,6 +72,64 @@ def test_demo_with_oracle_matches(tmp_path):
     assert set(read_poses(tmp_path / "oracle" / "poses.txt")) == set(read_poses(tmp_path / "scene" / "gt_test.txt"))
 
 
-def test_demo_without_model_says_how(tmp_path):
-    r = runner.invoke(app, ["demo", "--work", str(tmp_path)])
-    assert r.exit_code == 2 and "--oracle-matches" in r.stderr
+def test_the_shipped_model_is_there_and_small():
+    from gsvisloc_cli.weights import default_model, resolve_model
+    from stages.nets.weights import load_model
+
+    path = default_model()
+    assert path is not None and resolve_model(None) == path
+    size = path.stat().st_size + path.with_suffix(".json").stat().st_size
+    assert size <= 50 * 2 ** 20
+    model, model_id = load_model(path)
+    assert model.cfg.name == "cpu" and len(model_id) == 64
+
+
+def test_commands_take_the_shipped_model_by_default(small_room, tmp_path):
+    from gsvisloc_cli.weights import default_model
+    from stages.artifacts import sha256_file
+
+    r = runner.invoke(app, ["match", "--scene", str(small_room / "scene.ply"), "--query",
+                            str(small_room / "images" / "test" / "000.png"), "--camera",
+                            "PINHOLE 320 240 262.5 262.5 160 120", "-o", str(tmp_path / "m.h5"), "--json", "-q"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(tmp_path / "m.h5") as f:
+        assert f.attrs["model_id"] == sha256_file(default_model())
+    args = ["localize", "--scene", str(small_room / "scene.ply"), "--query",
+            str(small_room / "images" / "test" / "000.png"), "--refine-iterations", "0", "-o", str(tmp_path / "loc"), "-q"]
+    r = runner.invoke(app, args + ["--image-size", "240x320"])  # portrait network input
+    assert r.exit_code == 0, r.output
+    with h5py.File(tmp_path / "loc" / "matches.h5") as f:
+        cfg = json.loads(f.attrs["config"])
+        assert (cfg["image_width"], cfg["image_height"]) == (240, 320)
+    r = runner.invoke(app, args + ["--image-size", "240"])
+    assert r.exit_code == 2 and "expected WxH" in r.stderr
+
+
+def test_a_missing_shipped_model_is_a_clear_error(monkeypatch, small_room, tmp_path):
+    import gsvisloc_cli.weights as w
+
+    monkeypatch.setattr(w, "HERE", tmp_path)
+    for cmd in (["demo", "--work", str(tmp_path)],
+                ["localize", "--scene", str(small_room / "scene.ply"), "--query",
+                 str(small_room / "images" / "test" / "000.png"), "-o", str(tmp_path / "o")]):
+        r = runner.invoke(app, cmd)
+        assert r.exit_code == 2 and "shipped model is missing" in r.stderr, r.output
+
+
+@pytest.mark.slow
+def test_demo_with_the_shipped_model(demo_work):
+    """The demo runs the network chain with the shipped model on its room (seed 0, not a training scene). No
+    accuracy floor yet: the shipped model localizes none of the demo views (README: the shipped model)."""
+    from gsvisloc_cli.weights import default_model
+    from stages.artifacts import sha256_file
+
+    r = runner.invoke(app, ["demo", "--work", str(demo_work), "--refine-iterations", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert not res["oracle"] and res["model"] == str(default_model())
+    assert res["final"]["num_queries"] == 10
+    assert "ORACLE" not in r.stderr
+    with h5py.File(demo_work / "run" / "matches.h5") as f:  # the network's matches, one group per test view
+        found = []
+        f.visititems(lambda name, obj: found.append(name) if name.endswith("/keypoints") else None)
+        assert len(found) == 10 and f.attrs["model_id"] == sha256_file(default_model())
