@@ -20,17 +20,6 @@ from pathlib import Path
 import numpy as np
 
 
-def look_at(centre, target, up) -> np.ndarray:
-    """cam_from_world (3, 4), COLMAP axes (x right, y down, z forward), ``up`` pointing up in the image."""
-    f = np.asarray(target, float) - centre
-    f /= np.linalg.norm(f)
-    right = np.cross(f, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(f, right)
-    R = np.stack([right, down, f])
-    return np.c_[R, -R @ centre]
-
-
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("ply", type=Path)
@@ -49,6 +38,7 @@ def main():
     from stages.gaussians import load_gaussians
     from stages.geometry import parse_camera, rigid_from_matrix, write_poses, write_queries
     from stages.raster.views import RenderConfig, render_to_files
+    from stages.synthlib.paths import look_at
 
     g = load_gaussians(a.ply)
     means = g.means_N3[np.isfinite(g.means_N3).all(1) & (g.opacities_N >= 0.9)]
@@ -73,7 +63,8 @@ def main():
         el = np.radians(rng.uniform(a.min_elevation, a.max_elevation))
         C = centre + dist * (np.cos(el) * (np.cos(az) * e1 + np.sin(az) * e2) + np.sin(el) * up)
         target = centre + rng.normal(0, 0.05 * radius, 3)
-        pose = look_at(C, target, up)
+        R = look_at(C, target, up=up)
+        pose = np.c_[R, -R @ C]
         name = f"test/{k:03d}.png"
         rec = render_to_files(RenderConfig(), g, cam, pose, a.out / "images" / name)
         if rec["coverage"] < a.min_coverage:

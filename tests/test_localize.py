@@ -133,3 +133,43 @@ def test_demo_with_the_shipped_model(demo_work):
         found = []
         f.visititems(lambda name, obj: found.append(name) if name.endswith("/keypoints") else None)
         assert len(found) == 10 and f.attrs["model_id"] == sha256_file(default_model())
+
+
+def test_shipped_model_scripts_orbit_eval_package(tiny_synth, tiny_model, tmp_path):
+    """scripts/orbit_views.py -> a scene folder; scripts/eval_unseen.py localizes it; package_model.py copies a
+    checkpoint with its threshold set."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from stages.artifacts import sha256_file
+    from stages.geometry import camera_center
+    from stages.nets.weights import read_model_json
+
+    scripts = Path(__file__).resolve().parents[1] / "scripts"
+    views = tmp_path / "views"
+    r = subprocess.run([sys.executable, str(scripts / "orbit_views.py"), str(tiny_synth / "scene.ply"), "--out",
+                        str(views), "--views", "3", "--up", "0,0,1", "--distance", "3", "--min-coverage", "0",
+                        "--camera", "PINHOLE 160 120 131.25 131.25 80 60"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    poses = read_poses(views / "gt_test.txt")
+    assert sorted(poses) == [f"test/{k:03d}.png" for k in range(3)]
+    assert set(read_queries(views / "queries_with_intrinsics.txt")) == set(poses)
+    centres = np.array([camera_center(p) for p in poses.values()])
+    dists = np.linalg.norm(centres - centres.mean(0), axis=1)
+    assert np.all(dists > 0.5) and all((views / "images" / n).is_file() for n in poses)
+    for p in poses.values():  # each camera looks at the orbit's centre, up in the image is world +z
+        R = p.rotation.matrix()
+        assert R[1] @ np.array([0, 0, 1.0]) < 0  # the camera's y (down) points against world up
+    r = subprocess.run([sys.executable, str(scripts / "eval_unseen.py"), str(views), "--out", str(tmp_path / "ev"),
+                        "--model", str(tiny_model), "--localize-args", "--threshold 0 --refine-iterations 0"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "ev" / "eval_unseen.json").read_text())
+    assert res["pooled"]["pnp"]["num_queries"] == 3 and "views" in res["per_scene"]
+    out = tmp_path / "pkg" / "m.safetensors"
+    r = subprocess.run([sys.executable, str(scripts / "package_model.py"), str(tiny_model), "--threshold", "0.1",
+                        "--note", "test", "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sha256_file(out) == sha256_file(tiny_model) and read_model_json(out)["threshold"] == 0.1
+    assert json.loads(out.with_suffix(".json").read_text())["provenance"]["note"] == "test"

@@ -33,12 +33,12 @@ def _axis_angle(v_3) -> np.ndarray:
     return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
 
 
-def look_at(centre, target, roll: float = 0.0) -> np.ndarray:
-    """cam_from_world rotation of a camera at ``centre`` looking at ``target``, world z up (COLMAP axes:
-    x right, y down, z forward), rolled by ``roll`` radians about the optical axis."""
+def look_at(centre, target, roll: float = 0.0, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """cam_from_world rotation of a camera at ``centre`` looking at ``target``, world ``up`` (default z) up in
+    the image (COLMAP axes: x right, y down, z forward), rolled by ``roll`` radians about the optical axis."""
     f = np.asarray(target, float) - np.asarray(centre, float)
     f /= np.linalg.norm(f)
-    right = np.cross(f, [0.0, 0.0, 1.0])
+    right = np.cross(f, np.asarray(up, float))
     right /= np.linalg.norm(right)
     down = np.cross(f, right)
     R_cw = np.stack([right, down, f])  # rows: camera axes in world
