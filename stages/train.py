@@ -158,6 +158,7 @@ class Trainer:
         if not self.steps:
             raise InputError("the training scenes have no training views")
         self.rank, self.world = _dist_info()
+        self._batches: tuple = (None, [])  # (key, batches) of the last epoch asked for
         self.steps_per_epoch = len(self._epoch_batches(0, this_rank=False)) if len(self.train_scenes) > 1 else \
             math.ceil(len(self.steps) / (cfg.batch_size * self.world))
         if len(self.train_scenes) > 1:
@@ -333,6 +334,12 @@ class Trainer:
         epoch, in full batches but for one per scene), the pieces shuffled, rank r taking pieces r, r + N, ...
         ``this_rank=False``: every rank's pieces (to count them).
         """
+        key = (epoch, this_rank, self.rank, self.world)
+        if self._batches[0] != key:  # computed once per epoch, not at every step
+            self._batches = (key, self._make_epoch_batches(epoch, this_rank))
+        return self._batches[1]
+
+    def _make_epoch_batches(self, epoch: int, this_rank: bool) -> list[list[int]]:
         bs = self.cfg.batch_size
         if len(self.train_scenes) == 1:
             from torch.utils.data import DistributedSampler
