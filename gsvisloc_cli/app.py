@@ -53,6 +53,29 @@ def parse_image_size(text: str | None) -> tuple[int | None, int | None]:
     return w, h
 
 
+def query_set(query, queries, images, camera, max_image_pixels: int, quiet: bool):
+    """The queries of ``--query IMG [--camera ...]`` or ``--queries LIST --images DIR`` -> ({name: camera},
+    folder the names are relative to); warns (unless quiet) when a lone query's camera is a guess."""
+    from stages.errors import InputError
+    from stages.geometry import read_queries
+    from stages.images import single_query_camera
+
+    from .console import warn
+
+    if (query is None) == (queries is None):
+        raise InputError("give exactly one of --query IMG or --queries LIST --images DIR")
+    if query is not None:
+        cam, warning = single_query_camera(query, camera, max_image_pixels)
+        if warning and not quiet:
+            warn(warning)
+        return {query.name: cam}, query.parent
+    if images is None:
+        raise InputError("--queries needs --images DIR (the folder its names are relative to)")
+    if camera:
+        raise InputError("--camera is for --query; a query list carries its own cameras")
+    return read_queries(queries), images
+
+
 MaxPixelsOpt = typer.Option(100_000_000, "--max-image-pixels", help="Refuse query images with more pixels than "
                                                                     "this (checked before decoding; 0: no limit).")
 

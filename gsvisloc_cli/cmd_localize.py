@@ -6,7 +6,7 @@ from typing import List, Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size
+from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size, query_set
 from .weights import resolve_model
 
 
@@ -41,26 +41,14 @@ def localize_cmd(
 
     from stages import localize, match, pnp
     from stages.errors import InputError
-    from stages.geometry import read_queries
-    from stages.images import single_query_camera
 
     from .console import err, print_json, warn
 
-    if (query is None) == (queries is None):
-        raise InputError("give exactly one of --query IMG or --queries LIST --images DIR")
+    qdict, folder = query_set(query, queries, images, camera, max_image_pixels, quiet)
     if oracle_matches and gt is None:
         raise InputError("--oracle-matches needs --gt (the poses the matches are made from)")
     if not oracle_matches:
         model = resolve_model(model)
-    if query is not None:
-        cam, warning = single_query_camera(query, camera, max_image_pixels)
-        if warning and not quiet:
-            warn(warning)
-        qdict, folder = {query.name: cam}, query.parent
-    else:
-        if images is None:
-            raise InputError("--queries needs --images DIR")
-        qdict, folder = read_queries(queries), images
     w, h = parse_image_size(image_size)
     cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, image_width=w,
                                   image_height=h, device=device, max_image_pixels=max_image_pixels)

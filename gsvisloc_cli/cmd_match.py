@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size
+from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size, query_set
 from .weights import resolve_model
 
 ModelOpt = typer.Option(None, "--model", "-m", help="Model checkpoint: NAME.safetensors with NAME.json beside it "
@@ -64,25 +64,10 @@ def match_cmd(
 ):
     """Match query images against the scene: 3D-2D correspondences in original-image pixels."""
     from stages import match
-    from stages.errors import InputError
-    from stages.geometry import read_queries
-    from stages.images import single_query_camera
 
-    from .console import err, kv_table, print_json, progress_bar, warn
+    from .console import err, kv_table, print_json, progress_bar
 
-    if (query is None) == (queries is None):
-        raise InputError("give exactly one of --query IMG or --queries LIST --images DIR")
-    if query is not None:
-        cam, warning = single_query_camera(query, camera, max_image_pixels)
-        if warning and not quiet:
-            warn(warning)
-        qdict, folder = {query.name: cam}, query.parent
-    else:
-        if images is None:
-            raise InputError("--queries needs --images DIR (the folder its names are relative to)")
-        if camera:
-            raise InputError("--camera is for --query; a query list carries its own cameras")
-        qdict, folder = read_queries(queries), images
+    qdict, folder = query_set(query, queries, images, camera, max_image_pixels, quiet)
     w, h = parse_image_size(image_size)
     cfg = match.MatchConfig(threshold=threshold, image_width=w, image_height=h, device=device,
                             max_image_pixels=max_image_pixels)

@@ -111,3 +111,18 @@ def test_not_an_artifact(tmp_path):
     p = _good(tmp_path)
     r = runner.invoke(app, ["prep-gs", str(p), "-o", str(tmp_path / "x.h5")])
     assert r.exit_code == 2 and "not a valid scene artifact" in r.stderr and "--overwrite" in r.stderr
+
+
+@pytest.mark.parametrize("command", ["match", "localize"])
+def test_query_flags_checked_alike_by_match_and_localize(tmp_path, command):
+    """One parser for the query flags: both commands refuse the same mixes, before any model or scene is read."""
+    (tmp_path / "q.txt").write_text("a.png PINHOLE 64 48 50 50 32 24\n")
+    base = [command, "--scene", str(tmp_path / "none.ply"), "-o", str(tmp_path / "out")]
+    cases = [([], "give exactly one of --query IMG or --queries LIST"),
+             (["--queries", str(tmp_path / "q.txt")], "--queries needs --images DIR"),
+             (["--queries", str(tmp_path / "q.txt"), "--images", str(tmp_path), "--camera", "PINHOLE 64 48 50 50 32 24"],
+              "--camera is for --query")]
+    for extra, message in cases:
+        r = runner.invoke(app, base + extra)
+        assert r.exit_code == 2 and message in r.stderr, (extra, r.output)
+    assert not (tmp_path / "out").exists()
