@@ -119,7 +119,8 @@ def test_a_missing_shipped_model_is_a_clear_error(monkeypatch, small_room, tmp_p
 @pytest.mark.slow
 def test_demo_with_the_shipped_model(demo_work):
     """The demo runs the network chain with the shipped model on its room (seed 0, not a training scene). No
-    accuracy floor yet: the shipped model localizes none of the demo views (README: the shipped model)."""
+    accuracy floor yet: the shipped model localizes 1 of the 10 demo views with 3 refine iterations (README: the
+    shipped model), one pose that a last-bit change of the CPU's arithmetic could flip."""
     from gsvisloc_cli.weights import default_model
     from stages.artifacts import sha256_file
 
