@@ -6,7 +6,8 @@ from typing import List, Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size, query_set
+from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size,
+                  query_set)
 from .weights import resolve_model
 
 

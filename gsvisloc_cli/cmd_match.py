@@ -6,7 +6,8 @@ from typing import Optional
 
 import typer
 
-from .app import DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size, query_set
+from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size,
+                  query_set)
 from .weights import resolve_model
 
 ModelOpt = typer.Option(None, "--model", "-m", help="Model checkpoint: NAME.safetensors with NAME.json beside it "

@@ -120,8 +120,8 @@ def test_query_flags_checked_alike_by_match_and_localize(tmp_path, command):
     base = [command, "--scene", str(tmp_path / "none.ply"), "-o", str(tmp_path / "out")]
     cases = [([], "give exactly one of --query IMG or --queries LIST"),
              (["--queries", str(tmp_path / "q.txt")], "--queries needs --images DIR"),
-             (["--queries", str(tmp_path / "q.txt"), "--images", str(tmp_path), "--camera", "PINHOLE 64 48 50 50 32 24"],
-              "--camera is for --query")]
+             (["--queries", str(tmp_path / "q.txt"), "--images", str(tmp_path), "--camera",
+               "PINHOLE 64 48 50 50 32 24"], "--camera is for --query")]
     for extra, message in cases:
         r = runner.invoke(app, base + extra)
         assert r.exit_code == 2 and message in r.stderr, (extra, r.output)
