@@ -6,10 +6,11 @@ queries_with_intrinsics.txt, gt_test.txt).
     python3 scripts/orbit_views.py ../shared/data/real-3dgs/guitar/guitar.ply --out runs/guitar_views
     python3 scripts/eval_unseen.py runs/guitar_views --out runs/eval_guitar
 
-The orbit circles the centre of the Gaussians with sigmoid(opacity) >= 0.9 (the middle of their 2-98th percentile box)
-about the given up axis, at --distance (default: 2x the 90th-percentile radius of those Gaussians), with elevations drawn in
-[--min-elevation, --max-elevation] degrees and azimuths evenly spread over --azimuth-range; seeded, so a
-rerun writes the same views. Views where less than --min-coverage of the image is covered are skipped.
+The orbit circles the centre of the Gaussians with sigmoid(opacity) >= 0.9 (the middle of their 2-98th
+percentile box) about the given up axis, at --distance (default: 2x the 90th-percentile radius of those
+Gaussians), with elevations drawn in [--min-elevation, --max-elevation] degrees and azimuths evenly spread
+over --azimuth-range; seeded, so a rerun writes the same views. Views where less than --min-coverage of the
+image is covered are skipped.
 """
 from __future__ import annotations
 

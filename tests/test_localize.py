@@ -60,16 +60,15 @@ def demo_work(tmp_path_factory):
 
 
 def test_demo_with_oracle_matches(demo_work):
-    tmp_path = demo_work
-    r = runner.invoke(app, ["demo", "--oracle-matches", "--work", str(tmp_path), "--refine-iterations", "1",
+    r = runner.invoke(app, ["demo", "--oracle-matches", "--work", str(demo_work), "--refine-iterations", "1",
                             "--json"])
     assert r.exit_code == 0, r.output
     assert "ORACLE MATCHES" in r.stderr
     res = json.loads(r.stdout)
     assert res["oracle"] and res["final"]["num_localized"] == 10
     assert res["pnp"]["median_t_cm"] < 0.1 and res["final"]["median_t_cm"] < 0.1  # sub-millimetre
-    assert (tmp_path / "oracle" / "cdf.png").exists()
-    assert set(read_poses(tmp_path / "oracle" / "poses.txt")) == set(read_poses(tmp_path / "scene" / "gt_test.txt"))
+    assert (demo_work / "oracle" / "cdf.png").exists()
+    assert set(read_poses(demo_work / "oracle" / "poses.txt")) == set(read_poses(demo_work / "scene" / "gt_test.txt"))
 
 
 def test_the_shipped_model_is_there_and_small():
@@ -95,7 +94,8 @@ def test_commands_take_the_shipped_model_by_default(small_room, tmp_path):
     with h5py.File(tmp_path / "m.h5") as f:
         assert f.attrs["model_id"] == sha256_file(default_model())
     args = ["localize", "--scene", str(small_room / "scene.ply"), "--query",
-            str(small_room / "images" / "test" / "000.png"), "--refine-iterations", "0", "-o", str(tmp_path / "loc"), "-q"]
+            str(small_room / "images" / "test" / "000.png"), "--refine-iterations", "0", "-o", str(tmp_path / "loc"),
+            "-q"]
     r = runner.invoke(app, args + ["--image-size", "240x320"])  # portrait network input
     assert r.exit_code == 0, r.output
     with h5py.File(tmp_path / "loc" / "matches.h5") as f:
