@@ -15,7 +15,9 @@ def pnp_cmd(
     matches: Path = typer.Argument(..., metavar="MATCHES_H5", help="matches.h5 written by match."),
     output: Path = typer.Option(..., "--output", "-o", help="The poses.h5 to write (resumable)."),
     poses_txt: Optional[Path] = typer.Option(None, "--poses-txt", help="hloc poses file (default: OUTPUT with .txt)."),
-    max_error: float = typer.Option(8.0, help="RANSAC inlier threshold in original-image pixels."),
+    max_error: Optional[float] = typer.Option(None, help="RANSAC inlier threshold in original-image pixels (default: "
+                                              "auto, 6 network pixels times the query's resize factor, 8 for a "
+                                              "coarse-only model; 8 px for matches without a network size)."),
     min_inliers: int = typer.Option(6, help="Fewer inliers than this is a failure."),
     max_trials: int = typer.Option(10_000, help="RANSAC iterations at most."),
     seed: int = typer.Option(0, help="RANSAC seed (results are deterministic)."),

@@ -15,12 +15,22 @@ def train_cmd(
     scenes: List[Path] = typer.Option(..., "--scenes", help="Scene folder (synth output, COLMAP model + images, "
                                                             "or transforms.json); repeat for several."),
     output: Path = typer.Option(..., "--output", "-o", help="Run folder: checkpoints, metrics.jsonl."),
-    preset: str = typer.Option("cpu", help="Model preset: cpu or paper."),
+    preset: str = typer.Option("cpu", help="Model preset and training recipe: cpu (the best recipe measured on "
+                                           "2 CPU cores; bound it with --minutes) or paper (the paper's GPU "
+                                           "settings: batch 1, lr 1e-4 constant, 100 epochs, 480x480, no geometric "
+                                           "augmentation)."),
     mode: str = typer.Option("single", help="single | multi | cross."),
     test_scenes: Optional[List[Path]] = typer.Option(None, "--test-scenes", help="cross mode: held-out scenes."),
-    epochs: int = typer.Option(100, help="Epochs (passes over every training view)."),
-    lr: float = typer.Option(1e-4, help="Adam learning rate."),
-    batch_size: int = typer.Option(1, help="Views per step (they share one scene encoding)."),
+    epochs: Optional[int] = typer.Option(None, help="Epochs (passes over every training view; default: the "
+                                                    "recipe's, cpu 1000: --minutes ends the run, paper 100)."),
+    lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: the recipe's, cpu 3e-4, paper 1e-4)."),
+    batch_size: Optional[int] = typer.Option(None, help="Views per step, sharing one scene encoding (default: "
+                                                        "the recipe's, cpu 4, paper 1)."),
+    schedule: Optional[str] = typer.Option(None, help="Learning rate: cosine (warm-up, then decay to 5 % over "
+                                                      "--minutes or the epochs; cpu) or constant (paper)."),
+    augment: Optional[float] = typer.Option(None, help="Probability of a geometric augmentation per view (zoom "
+                                                       "up to 1.3, in-plane rotation up to 10 deg; cpu 0.8, "
+                                                       "paper 0)."),
     image_size: Optional[str] = typer.Option(None, help="Training resolution WxH (default: the preset's)."),
     fine: bool = typer.Option(True, "--fine/--no-fine", help="Train the fine level (the paper skips it for multi/cross; "
                                                              "the untrained fine heads stay in the model)."),
@@ -34,7 +44,11 @@ def train_cmd(
                                                      "sampled Gaussians). Default: kpconv."),
     no_align: bool = typer.Option(False, "--no-align", help="Ablation: no 3D-2D alignment (attention) module; "
                                                             "dual-softmax straight on the encoder outputs."),
-    minutes: Optional[float] = typer.Option(None, help="Stop (with a checkpoint) after this many minutes."),
+    minutes: Optional[float] = typer.Option(None, help="The run's budget in wall minutes, everything counted: "
+                                            "loading, depth rendering, training steps and validation, over "
+                                            "every --resume of the folder. The run checkpoints and stops when "
+                                            "it is spent (resume with a larger value to go on); the cosine "
+                                            "schedule decays over it."),
     snapshot_minutes: Optional[float] = typer.Option(None, help="Keep the weights every this many training "
                                                      "minutes in RUN/snapshots/ (for a learning curve)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
@@ -42,6 +56,11 @@ def train_cmd(
     init_from: Optional[Path] = typer.Option(None, "--init-from", help="Start from this model checkpoint's weights "
                                              "(fine-tuning, e.g. from `gsvisloc_cli/weights/default.safetensors`)."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
+    settings: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE",
+                                                 help="Any training or model setting, for experiments (e.g. "
+                                                      "coarse_target=exact, dustbin=false, num_points=4096; "
+                                                      "EXPERIMENTS.md); repeat for several. A resumed run needs "
+                                                      "the same ones."),
     device: str = DeviceOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
     """Train GSVisLoc; resumable, with validation (median error and recall at 5 cm / 5 deg) each epoch."""
@@ -54,11 +73,21 @@ def train_cmd(
     from .console import err, print_json, warn
 
     w, h = parse_image_size(image_size)
-    cfg = TrainConfig(preset=preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
-                      image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
-                      scene_encoder=scene_encoder, align=False if no_align else None,
-                      fine_level=False if coarse_only else None,
-                      init_from=None if init_from is None else _sha256(init_from))
+    train_set, model_set = _parse_settings(settings or [])
+    cfg = TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
+                                 image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
+                                 scene_encoder=scene_encoder, align=False if no_align else None,
+                                 fine_level=False if coarse_only else None, schedule=schedule, augment=augment,
+                                 minutes=minutes, init_from=None if init_from is None else _sha256(init_from))
+    cfg = cfg.with_(**train_set)
+    model_config = None
+    if model_set:
+        from stages.nets.config import preset as model_preset
+
+        try:
+            model_config = model_preset(preset).with_(**model_set)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"--set: {e}") from None
     if (output / "last.safetensors").exists() and not resume:
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
     rank, world = init_distributed(resolve_device(device))
@@ -66,12 +95,14 @@ def train_cmd(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device), init_from=init_from,
+                     model_config=model_config,
                      log=(lambda s: None) if quiet else (lambda s: err.print(s, soft_wrap=True)))
     for c in caught:
         if not quiet and init_from is None and "random initialisation" in str(c.message):
             warn(str(c.message))
     if resume and tr.resume():
-        err.print(f"resumed at epoch {tr.epoch}, step {tr.global_step}") if not quiet else None
+        err.print(f"resumed at epoch {tr.epoch}, step {tr.global_step} ({tr.train_seconds / 60:.1f} minutes "
+                  "spent)") if not quiet else None
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     total = cfg.epochs * tr.steps_per_epoch
@@ -83,7 +114,7 @@ def train_cmd(
             prog.update(task, completed=rec["step"],
                         description=f"epoch {rec['epoch']} loss {rec['loss']:.3f} (c {rec['loss_c']:.3f} f {rec['loss_f']:.3f})")
 
-        result = tr.fit(max_minutes=minutes, on_step=on_step, snapshot_minutes=snapshot_minutes)
+        result = tr.fit(on_step=on_step, snapshot_minutes=snapshot_minutes)
     result.update(run_dir=str(output), epoch=tr.epoch, global_step=tr.global_step, best_recall_5cm_5deg=tr.best,
                   world_size=world)
     import os
@@ -98,6 +129,38 @@ def train_cmd(
         print_json(result)
     if result["stopped"].startswith("signal"):  # stopped by SIGINT/SIGTERM with a checkpoint: 128 + signal
         raise typer.Exit(128 + int(result["stopped"].split()[1]))
+
+
+def _parse_settings(items: list[str]) -> tuple[dict, dict]:
+    """``KEY=VALUE`` items -> (training settings, model settings); values are JSON (numbers, true/false, lists)
+    or plain strings."""
+    import json
+    from dataclasses import fields
+
+    from stages.errors import InputError
+    from stages.nets.config import ModelConfig
+    from stages.train import TrainConfig
+
+    train_keys = {f.name for f in fields(TrainConfig)}
+    model_keys = {f.name for f in fields(ModelConfig)} - {"name"}
+    out: tuple[dict, dict] = ({}, {})
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise InputError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        if isinstance(value, list):
+            value = tuple(value)
+        if key in train_keys:
+            out[0][key] = value
+        elif key in model_keys:
+            out[1][key] = value
+        else:
+            raise InputError(f"--set {key!r}: not a training or model setting")
+    return out
 
 
 def _sha256(path: Path) -> str:

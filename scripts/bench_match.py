@@ -1,5 +1,5 @@
 """Benchmark case ``match`` (registered by scripts/bench.py): per-query match time for both presets at
-480x480 against an encoded 100K-Gaussian scene, FLOPs of one forward pass against this CPU's measured fp32
+their network size (cpu 320x240, paper 480x480) against an encoded 100K-Gaussian scene, FLOPs of one forward pass against this CPU's measured fp32
 matmul rate (the floor), and the scene encoding time."""
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def bench_match(args) -> str:
     g = random_gaussians(100_000, sh_degree=3, seed=0)
     rows = [f"Measured fp32 matmul rate (2048x2048 `torch.mm`, {torch.get_num_threads()} threads): "
             f"{rate:.1f} GFLOP/s.", "",
-            "| preset | scene prep (numpy) | scene encoding | N_g | match per query, 480x480 | FLOPs per query | "
+            "| preset | scene prep (numpy) | scene encoding | N_g | match per query | FLOPs per query | "
             "floor at the matmul rate | target |", "|---|---|---|---|---|---|---|---|"]
     for name in args.presets.split(","):
         cfg = preset(name)
@@ -48,21 +48,22 @@ def bench_match(args) -> str:
         t_prep = time.perf_counter() - t
         with torch.no_grad():
             t_enc = _timed(lambda: net.encode_scene(scene))
-            Q, F = net.encode_scene(scene)
+            Q, F, A = net.encode_scene(scene)
             centre = torch.tensor(scene.centre_3)
-            img = torch.rand(1, 3, 480, 480)
-            net(img, Q, F, centre, scene.extent)  # warm-up
+            img = torch.rand(1, 3, cfg.image_height, cfg.image_width)
+            net(img, Q, F, centre, scene.extent, anchor_SA=A)  # warm-up
             reps = args.repeat if name == "cpu" else 1
-            t_match = min(_timed(lambda: net(img, Q, F, centre, scene.extent)) for _ in range(reps))
+            t_match = min(_timed(lambda: net(img, Q, F, centre, scene.extent, anchor_SA=A)) for _ in range(reps))
             with FlopCounterMode(display=False) as fc:
-                net(img, Q, F, centre, scene.extent)
+                net(img, Q, F, centre, scene.extent, anchor_SA=A)
             flops = fc.get_total_flops()
         target = "<= 1.0 s: " + ("yes" if t_match <= 1.0 else "NO") if name == "cpu" else ""
         rows.append(f"| {name} | {t_prep:.2f} s | {t_enc:.2f} s ({len(scene.features_NF):,} Gaussians) | "
                     f"{len(Q):,} | {t_match:.2f} s | {flops / 1e9:.1f} G | {flops / 1e9 / rate:.2f} s | {target} |")
     head = "### match: the GSVisLoc network on the CPU (random weights; speed does not depend on them)"
     notes = ("Match time is one forward pass (image encoder, alignment, coarse and fine matching) for a "
-             "480x480 query against the already encoded scene; the scene encoding is done once per scene "
+             "query at the preset's network size (cpu 320x240, paper 480x480) against the already encoded "
+             "scene; the scene encoding is done once per scene "
              "and cached by `encode-scene`. FLOPs are counted by `torch.utils.flop_counter` (matmuls, "
              "convolutions, attention).")
     return "\n".join([head, "", *rows, "", notes])

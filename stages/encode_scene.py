@@ -52,12 +52,14 @@ def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: s
         notes.append(f"scene filtered at opacity >= {prep_min}, the model was trained at >= {net.cfg.min_opacity}")
     scene = prepare_scene(g, net.cfg, seed=config.seed)
     with torch.no_grad():
-        points, feats = net.encode_scene(scene)
+        points, feats, anchor = net.encode_scene(scene)
     points, feats = points.cpu().numpy().astype(np.float32), feats.cpu().numpy().astype(np.float32)
 
     def fill(f):
         f.create_dataset("points", data=points)
         f.create_dataset("features", data=feats)
+        if anchor is not None:  # the fine level's per-point anchor features (fine_query="anchor")
+            f.create_dataset("anchor_features", data=anchor.cpu().numpy().astype(np.float32))
         a = f.attrs
         a["num_gaussians_used"] = len(scene.features_NF)
         a["num_points"] = len(points)
@@ -73,12 +75,14 @@ def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: s
 
 
 def load_features(path: str | Path, scene_id: str | None = None) -> dict:
-    """points (S, 3), features (S, C), pe_centre, pe_extent, scene_id, model_id, model config."""
+    """points (S, 3), features (S, C), anchor_features (S, C_1) or None, pe_centre, pe_extent, scene_id,
+    model_id, model config."""
     with open_h5(path, "scene_features", scene_id=scene_id) as f:
         meta = read_meta(f)
         if "model_id" not in meta:
             raise InputError("scene_features file has no model_id", path)
-        return dict(points=f["points"][...], features=f["features"][...], pe_centre=f.attrs["pe_centre"][...],
+        anchor = f["anchor_features"][...] if "anchor_features" in f else None
+        return dict(points=f["points"][...], features=f["features"][...], anchor_features=anchor, pe_centre=f.attrs["pe_centre"][...],
                     pe_extent=float(f.attrs["pe_extent"]), scene_id=meta["scene_id"], model_id=meta["model_id"],
                     model=meta["config"]["model"], num_points=int(f.attrs["num_points"]))
 

@@ -20,7 +20,7 @@ from .images import DEFAULT_MAX_PIXELS
 @dataclass(frozen=True)
 class LocalizeConfig:
     refine_iterations: int = 3   # 0: no refinement
-    pnp_max_error: float = 8.0
+    pnp_max_error: float | None = None  # None: pnp's auto threshold
     refine_max_error: float = 4.0
     threshold: float | None = None
     image_width: int | None = None   # network input (None: the model's)

@@ -1,9 +1,10 @@
 """Stage ``match``: query images + an encoded scene -> matches.h5 (pixel-level 3D-2D correspondences).
 
 Per query group: ``keypoints (M, 2)`` float32 in original-image pixels (pixel centres at +0.5),
-``points3D (M, 3)`` float32 scene coordinates, ``scores (M,)`` coarse confidence, ``point_ids (M,)`` rows of
-scene_feats' /points, ``variance (M,)`` of the fine heatmap (original pixels squared), and the attribute
-``camera`` (``MODEL W H params...``). The network's resize is undone before anything is written.
+``points3D (M, 3)`` float32 scene coordinates, ``scores (M,)`` coarse confidence (matches sorted by it,
+highest first), ``point_ids (M,)`` rows of scene_feats' /points, ``variance (M,)`` of the fine heatmap (total
+variance in original pixels squared: each axis's variance scaled by its own resize factor squared), and the
+attribute ``camera`` (``MODEL W H params...``). The network's resize is undone before anything is written.
 """
 from __future__ import annotations
 
@@ -117,6 +118,9 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     points = torch.as_tensor(sf["points"], device=device)
     feats = torch.as_tensor(sf["features"], device=device)
     centre = torch.as_tensor(sf["pe_centre"], dtype=torch.float32, device=device)
+    anchor = None if sf["anchor_features"] is None else torch.as_tensor(sf["anchor_features"], device=device)
+    if net.uses_anchor_features and anchor is None:
+        raise InputError("has no anchor_features, which this model's fine level needs; rerun encode-scene", feats_path)
     with BatchWriter(output, "matches", config=cfg_json, inputs=inputs, scene_id=sf["scene_id"],
                      model_id=model_id, overwrite=overwrite) as writer:
         todo = [n for n in names if n not in writer.done]
@@ -127,7 +131,7 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
             check_size(images / name, w, h, cam)
             with torch.no_grad():
                 out = net(_to_tensor(rgb, W, H, device), points, feats, centre, sf["pe_extent"],
-                          threshold=config.threshold)
+                          threshold=config.threshold, anchor_SA=anchor)
             sx, sy = w / W, h / H  # network pixels -> original pixels (edges at integers in both)
             kp = out["xy"].cpu().numpy() * np.array([sx, sy], np.float32)
             writer.add(name, {
@@ -135,7 +139,7 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
                 "points3D": out["points3d"].cpu().numpy().astype(np.float32),
                 "scores": out["mconf"].cpu().numpy().astype(np.float32),
                 "point_ids": out["j"].cpu().numpy().astype(np.int64),
-                "variance": (out["var"].cpu().numpy() * sx * sy).astype(np.float32),
+                "variance": (out["var"].cpu().numpy() @ np.array([sx * sx, sy * sy])).astype(np.float32),
             }, {"camera": camera_to_text(cam), "image_size": [w, h], "network_size": [W, H]})
             if progress:
                 progress(done, len(todo))

@@ -4,6 +4,12 @@ pycolmap's ``estimate_and_refine_absolute_pose`` with every RANSAC option set he
 default is not ours): the threshold is in pixels of the original image and the query camera's full model,
 distortion included, is used. A query with fewer than ``min_matches`` matches, a RANSAC failure or fewer than
 ``min_inliers`` inliers is stored with ``success = false`` and the reason; no pose is made up.
+
+The threshold follows the precision of the matches unless given (``max_error=None``, "auto"): a network match
+is placed to within a few network pixels, so the threshold is ``AUTO_NET_PX`` network pixels (6 for a model
+with a fine level, 8 = one coarse cell for a coarse-only model) times the query's resize factor (the larger of
+width and height), e.g. 12 px for a 640 x 480 photo matched at 320 x 240; matches without a network size
+(ground-truth or external ones) get ``DEFAULT_MAX_ERROR``.
 """
 from __future__ import annotations
 
@@ -16,9 +22,20 @@ import numpy as np
 from .errors import InputError
 
 
+DEFAULT_MAX_ERROR = 8.0  # original pixels, for matches that carry no network size
+AUTO_NET_PX = {True: 6.0, False: 8.0}  # network pixels, by whether the model has a fine level
+
+
+def auto_max_error(model_cfg, scale_xy: tuple[float, float]) -> float:
+    """The "auto" RANSAC threshold in original pixels for a model (ModelConfig or its JSON) whose network image
+    is ``scale_xy`` times smaller than the query on each axis."""
+    fine = model_cfg.get("fine_level", True) if isinstance(model_cfg, dict) else model_cfg.fine_level
+    return AUTO_NET_PX[bool(fine)] * max(scale_xy)
+
+
 @dataclass(frozen=True)
 class PnPConfig:
-    max_error: float = 8.0         # RANSAC inlier threshold, original-image pixels
+    max_error: float | None = None  # RANSAC inlier threshold, original-image pixels (None: auto, see above)
     min_inlier_ratio: float = 0.01
     confidence: float = 0.99999
     min_num_trials: int = 100
@@ -29,7 +46,7 @@ class PnPConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.max_error <= 0:
+        if self.max_error is not None and self.max_error <= 0:
             raise InputError(f"--max-error {self.max_error} must be positive")
         if self.min_matches < 4:
             raise InputError("PnP needs at least 4 matches (min_matches >= 4)")
@@ -56,7 +73,7 @@ def solve(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConf
     if m < cfg.min_matches:
         return PoseResult(False, f"only {m} matches (need {cfg.min_matches})", m, 0, None, np.zeros(m, bool))
     est = pycolmap.AbsolutePoseEstimationOptions()
-    est.ransac.max_error = cfg.max_error
+    est.ransac.max_error = DEFAULT_MAX_ERROR if cfg.max_error is None else cfg.max_error
     est.ransac.min_inlier_ratio = cfg.min_inlier_ratio
     est.ransac.confidence = cfg.confidence
     est.ransac.min_num_trials = cfg.min_num_trials
@@ -92,12 +109,19 @@ def result_datasets(r: PoseResult) -> tuple[dict, dict]:
 def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: str | Path | None = None,
         overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> Path:
     """Solve every query of ``matches``; write poses.h5 and the hloc text file (default: beside, .txt)."""
+    import json
+    from dataclasses import replace
+
     from .artifacts import BatchWriter, file_input, open_h5, query_datasets, query_names
     from .geometry import parse_camera
 
     output = Path(output)
     with open_h5(matches, "matches") as f:
         scene_id, model_id = str(f.attrs["scene_id"]), f.attrs.get("model_id")
+        try:
+            model_cfg = json.loads(str(f.attrs.get("config", "{}"))).get("model", {})
+        except ValueError:
+            model_cfg = {}
         names = query_names(f)
         inputs = {"matches": file_input(matches)}
         with BatchWriter(output, "poses", config=config.to_json(), inputs=inputs, scene_id=scene_id,
@@ -113,9 +137,15 @@ def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: s
                 if kp.ndim != 2 or kp.shape[1:] != (2,) or X.shape != (len(kp), 3):
                     raise InputError(f"query {name}: keypoints {kp.shape} and points3D {X.shape} are not (M, 2) "
                                      "and (M, 3)", matches)
-                r = solve(kp, X, cam, config)
+                qcfg = config
+                if config.max_error is None:
+                    qcfg = replace(config, max_error=DEFAULT_MAX_ERROR)
+                    if "network_size" in g.attrs and "image_size" in g.attrs:
+                        (w, h), (wn, hn) = g.attrs["image_size"], g.attrs["network_size"]
+                        qcfg = replace(config, max_error=auto_max_error(model_cfg, (w / wn, h / hn)))
+                r = solve(kp, X, cam, qcfg)
                 ds, attrs = result_datasets(r)
-                writer.add(name, ds, {**attrs, "camera": str(g.attrs["camera"])})
+                writer.add(name, ds, {**attrs, "camera": str(g.attrs["camera"]), "max_error": qcfg.max_error})
                 if progress:
                     progress(done, len(todo))
     write_poses_txt(output, Path(poses_txt) if poses_txt else output.with_suffix(".txt"))

@@ -30,10 +30,12 @@ def make(cfg: ModelConfig) -> GSVisLoc:
         return GSVisLoc(cfg).eval()
 
 
+# constant learning rate, no warm-up: learning is visible within a few steps
 def make_trainer(scene, run_dir, mcfg=TINY, **kw):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        cfg = TrainConfig(epochs=2, lr=1e-3, val_views=2, checkpoint_every=1000, colour_jitter=0.0, **kw)
+        cfg = TrainConfig(epochs=2, lr=1e-3, val_views=2, checkpoint_every=1000,
+                          schedule="constant", warmup_steps=0, colour_jitter=0.0, **kw)
         return Trainer(cfg, [scene], run_dir, model_config=mcfg)
 
 
@@ -92,7 +94,8 @@ def test_linear_scene_encoder_has_no_kpconv_weights_and_encodes_sampled_gaussian
     d = np.linalg.norm(sc.pyramid.points[-1][:, None] - sc.pyramid.points[0][None], axis=-1)
     assert set(ids.tolist()) == set(np.argmin(d, 1).tolist())
     with torch.no_grad():
-        Q, Fs = net.encode_scene(sc)
+        Q, Fs, A = net.encode_scene(sc)
+        assert A is None  # no anchor features without the KPConv encoder
         want = net.scene_encoder(torch.as_tensor(sc.features_NF[ids]))
     np.testing.assert_array_equal(Q.numpy(), sc.pyramid.points[0][ids])  # the Gaussians' own means
     torch.testing.assert_close(Fs, want)
@@ -102,21 +105,21 @@ def test_linear_scene_encoder_has_no_kpconv_weights_and_encodes_sampled_gaussian
 
 
 def test_no_align_has_no_aligner_and_matches_by_dual_softmax_of_the_encoder_outputs(tiny_synth):
-    net = make(TINY.with_(align=False))
+    net = make(TINY.with_(align=False, dustbin=False))
     keys = set(net.state_dict())
     assert not any(k.startswith(("aligner.", "point_pe.")) for k in keys)
     assert any(k.startswith("coarse.proj_img") for k in keys) and any(k.startswith("scene_encoder.") for k in keys)
     sc = prepare_scene(load_gaussians(tiny_synth / "scene.ply"), net.cfg)
     img = torch.rand(2, 3, 120, 160, generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
-        Q, Fs = net.encode_scene(sc)
-        out = net(img, Q, Fs, torch.as_tensor(sc.centre_3), sc.extent, threshold=0.0)
+        Q, Fs, A = net.encode_scene(sc)
+        out = net(img, Q, Fs, torch.as_tensor(sc.centre_3), sc.extent, threshold=0.0, anchor_SA=A)
         coarse, _ = net.image_encoder(img)
         a = F.normalize(net.coarse.proj_img(coarse.flatten(2).transpose(1, 2)), dim=-1)  # (B, L, C)
         b = F.normalize(net.coarse.proj_pts(Fs), dim=-1)  # (S, C)
         want = dual_softmax(torch.einsum("blc,sc->bls", a, b) / TINY.temperature)
         # no positional encoding: the scene frame does not enter
-        moved = net(img, Q, Fs, torch.as_tensor(sc.centre_3) + 5.0, 3 * sc.extent, threshold=0.0)
+        moved = net(img, Q, Fs, torch.as_tensor(sc.centre_3) + 5.0, 3 * sc.extent, threshold=0.0, anchor_SA=A)
     assert out["conf"].shape == (2, 15 * 20, len(Q))
     torch.testing.assert_close(out["conf"], want, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(moved["conf"], out["conf"])
@@ -124,9 +127,9 @@ def test_no_align_has_no_aligner_and_matches_by_dual_softmax_of_the_encoder_outp
     fnet = make(TINY)
     fsc = prepare_scene(load_gaussians(tiny_synth / "scene.ply"), TINY)
     with torch.no_grad():
-        Q, Fs = fnet.encode_scene(fsc)
-        c1 = fnet(img, Q, Fs, torch.as_tensor(fsc.centre_3), fsc.extent, threshold=0.0)["conf"]
-        c2 = fnet(img, Q, Fs, torch.as_tensor(fsc.centre_3) + 5.0, 3 * fsc.extent, threshold=0.0)["conf"]
+        Q, Fs, A = fnet.encode_scene(fsc)
+        c1 = fnet(img, Q, Fs, torch.as_tensor(fsc.centre_3), fsc.extent, threshold=0.0, anchor_SA=A)["conf"]
+        c2 = fnet(img, Q, Fs, torch.as_tensor(fsc.centre_3) + 5.0, 3 * fsc.extent, threshold=0.0, anchor_SA=A)["conf"]
     assert not torch.allclose(c1, c2)
 
 
@@ -138,13 +141,14 @@ def test_coarse_only_has_no_fine_weights_and_matches_at_cell_centres(tiny_synth)
     assert "image_encoder.coarse.weight" in keys and any(k.startswith("aligner.") for k in keys)
     sc = prepare_scene(load_gaussians(tiny_synth / "scene.ply"), net.cfg)
     with torch.no_grad():
-        Q, Fs = net.encode_scene(sc)
+        Q, Fs, A = net.encode_scene(sc)
+        assert A is None  # coarse only: no fine query, no anchor features
         out = net(torch.rand(1, 3, 120, 160), Q, Fs, torch.as_tensor(sc.centre_3), sc.extent, threshold=0.0)
     i = out["i"]
     assert len(i) > 0
     want = torch.stack([i % 20 * 8 + 4, i // 20 * 8 + 4], -1).float()  # 20 coarse cells across 160 px
     torch.testing.assert_close(out["xy"], want)
-    torch.testing.assert_close(out["var"], torch.full((len(i),), 2 * 64 / 12))
+    torch.testing.assert_close(out["var"], torch.full((len(i), 2), 64 / 12))  # uniform in the cell, per axis
     full = make(TINY)
     assert any(k.startswith("fine.") for k in full.state_dict())
 

@@ -135,3 +135,28 @@ def test_single_query_intrinsics_from_exif(tmp_path):
     assert cam.params[0] == pytest.approx(200 / np.tan(np.radians(DEFAULT_FOV_DEG / 2))) and "60 degree" in note
     cam, note = single_query_camera(tmp_path / "n.png", "PINHOLE 400 300 300 300 200 150")
     assert note is None and cam.model.name == "PINHOLE"
+
+
+def test_match_scales_each_axis_variance_by_its_own_resize(tmp_path, scene, model_path):
+    """Issue 13 bug: the heatmap variance was scaled by sx * sy; an anisotropic resize (320 x 240 photo at a
+    160 x 160 network input: sx = 2, sy = 1.5) scales the x variance by sx^2 and the y variance by sy^2."""
+    d, ply, _ = scene
+    from stages.encode_scene import load_features
+    from stages.images import read_rgb
+    from stages.nets.weights import load_model
+
+    out = tmp_path / "m.h5"
+    match.run(match.MatchConfig(threshold=0.0, image_width=160, image_height=160), ply,
+              {"a.png": parse_camera("PINHOLE 320 240 260 260 160 120")}, d / "images", model_path, out)
+    net, _ = load_model(model_path)
+    sf = load_features(tmp_path / "m_scene_feats.h5")
+    with torch.no_grad():
+        o = net(match._to_tensor(read_rgb(d / "images" / "a.png"), 160, 160, "cpu"), torch.as_tensor(sf["points"]),
+                torch.as_tensor(sf["features"]), torch.as_tensor(sf["pe_centre"], dtype=torch.float32),
+                sf["pe_extent"], threshold=0.0, anchor_SA=torch.as_tensor(sf["anchor_features"]))
+    var = o["var"].numpy()
+    assert len(var) >= 2 and not np.allclose(var[:, 0], var[:, 1])  # anisotropic heatmaps: the check can fail
+    with h5py.File(out) as f:
+        got = f["a.png"]["variance"][...]
+    np.testing.assert_allclose(got, var[:, 0] * 4 + var[:, 1] * 2.25, rtol=1e-5)
+    assert not np.allclose(got, (var[:, 0] + var[:, 1]) * 3.0, rtol=1e-3)  # sx * sy * total differs

@@ -146,7 +146,85 @@ def test_fine_expectation_and_variance_on_synthetic_heatmap():
         mean, var = fm(fine, torch.zeros(1, 8), torch.tensor([0]), torch.tensor([2]), coarse_w=2)
     # cell index 2 with coarse width 2 -> (cx, cy) = (0, 1): corner (0, 8); fine pixel (3, 4) centre (7, 9)
     assert mean[0].tolist() == pytest.approx([7.0, 9.0], abs=1e-3)
-    assert var.item() < 1e-2
+    assert var.shape == (1, 2) and var.max().item() < 1e-2
+
+
+def _spike_window_module(origin: str, window: int) -> FineMatching:
+    """A fine module whose heatmap is the window's channel 0 (attention and 3D projection neutralised)."""
+    fm = FineMatching(8, 4, window=window, heads=1, origin=origin)
+    with torch.no_grad():
+        for p in fm.attn.parameters():
+            p.zero_()
+        fm.attn.norm2.weight.zero_()
+        fm.proj3d.weight.zero_()
+        fm.proj3d.bias.copy_(torch.tensor([1.0, 0, 0, 0]))
+    return fm
+
+
+def test_centred_window_reaches_the_neighbour_cells_and_the_corner_window_does_not():
+    """Issue 13: with the window starting at the cell's corner a point in the left neighbour cell cannot be
+    reached; a centred 8-wide window covers half of each neighbour."""
+    fine = torch.zeros(1, 4, 16, 16)  # 4 x 4 coarse cells of 8 px
+    fine[0, 0, 5, 2] = 60.0  # fine pixel (x=2, y=5): centre (5, 11), in coarse cell (0, 1) -- left of cell (1, 1)
+    cell = torch.tensor([1 * 4 + 1])  # (cx, cy) = (1, 1): image x in [8, 16)
+    with torch.no_grad():
+        centred, var = _spike_window_module("centre", 8)(fine, torch.zeros(1, 8), torch.tensor([0]), cell, coarse_w=4)
+        corner, _ = _spike_window_module("corner", 5)(fine, torch.zeros(1, 8), torch.tensor([0]), cell, coarse_w=4)
+    assert centred[0].tolist() == pytest.approx([5.0, 11.0], abs=1e-3)  # found, 3 px left of the cell
+    assert corner[0, 0].item() >= 8.0  # the corner window starts at the cell: the point is out of reach
+    # the centred window of an even width is centred on the cell: uniform heatmap -> the cell centre
+    fm = _spike_window_module("centre", 8)
+    with torch.no_grad():
+        mean, var = fm(torch.zeros(1, 4, 16, 16), torch.zeros(1, 8), torch.tensor([0]), cell, coarse_w=4)
+    assert mean[0].tolist() == pytest.approx([12.0, 12.0]) and var[0].tolist() == pytest.approx([21.0, 21.0])
+
+
+def test_fine_variance_is_per_axis():
+    fine = torch.zeros(1, 4, 8, 8)
+    fine[0, 0, 2, 1] = fine[0, 0, 2, 3] = 60.0  # two fine pixels on one row: x spread 4 px, no y spread
+    with torch.no_grad():
+        mean, var = _spike_window_module("corner", 5)(fine, torch.zeros(1, 8), torch.tensor([0]), torch.tensor([0]),
+                                                      coarse_w=2)
+    assert mean[0].tolist() == pytest.approx([5.0, 5.0], abs=1e-3)
+    assert var[0].tolist() == pytest.approx([4.0, 0.0], abs=1e-3)
+
+
+def test_dustbin_dual_softmax_hand_computed():
+    from stages.nets.matching import CoarseMatching
+
+    cm = CoarseMatching(4, dustbin=True)
+    with torch.no_grad():
+        cm.bin_score.fill_(0.5)
+    sim = torch.tensor([[[2.0, -1.0, 0.0], [0.0, 1.0, -3.0]]])  # (1, L=2, S=3)
+    logS, bin_pts, bin_cells = cm._log_parts(sim)
+    e, z = sim.exp(), np.exp(0.5)
+    over_cells = e / (e.sum(1, keepdim=True) + z)  # softmax over cells and the dustbin cell
+    over_pts = e / (e.sum(2, keepdim=True) + z)
+    torch.testing.assert_close(logS.exp(), over_cells * over_pts)
+    torch.testing.assert_close(bin_pts.exp(), z / (e.sum(1) + z))
+    torch.testing.assert_close(bin_cells.exp(), z / (e.sum(2) + z))
+    # a point that matches nothing well puts its mass in the dustbin: every S(., j) is small
+    sim2 = torch.cat([sim, torch.full((1, 2, 1), -8.0)], 2)
+    S2 = cm._log_parts(sim2)[0].exp()
+    assert S2[0, :, 3].max() < 1e-3 and S2[0, 0, 0] > 0.5
+
+
+def test_anchor_is_the_gaussian_nearest_to_each_last_stage_point():
+    cfg = small(preset("cpu"))
+    g = random_gaussians(3000, 2, seed=4)
+    sc = prepare_scene(g, cfg)
+    p0, pl = sc.pyramid.points[0], sc.pyramid.points[-1]
+    d = np.linalg.norm(pl[:, None] - p0[None], axis=-1)
+    np.testing.assert_allclose(d[np.arange(len(pl)), sc.anchor_ids], d.min(1), rtol=1e-6)  # nearest (ties aside)
+    net = make(cfg)
+    with torch.no_grad():
+        Q, F, A = net.encode_scene(sc)
+    np.testing.assert_array_equal(Q.numpy(), p0[sc.anchor_ids])  # a real Gaussian's mean, not the centroid
+    legacy = make(cfg.with_(anchor="centroid", fine_query="coarse"))
+    with torch.no_grad():
+        Qc, _, Ac = legacy.encode_scene(prepare_scene(g, legacy.cfg))
+    np.testing.assert_array_equal(Qc.numpy(), pl)
+    assert Ac is None
 
 
 def test_attention_backends_agree_in_shape_and_linear_is_exact_formula():
@@ -178,16 +256,17 @@ def test_block_shapes_for_presets(name):
     with torch.no_grad():
         coarse, fine = net.image_encoder(img)
         assert coarse.shape == (2, cfg.coarse_dim, 8, 12) and fine.shape == (2, cfg.fine_dim, 32, 48)
-        Q, F = net.encode_scene(sc)
+        Q, F, A = net.encode_scene(sc)
         S = len(sc.pyramid.points[-1])
-        assert Q.shape == (S, 3) and F.shape == (S, cfg.coarse_dim)
+        assert Q.shape == (S, 3) and F.shape == (S, cfg.coarse_dim) and A.shape == (S, cfg.kp_dims[0])
         assert 0.5 * cfg.num_points <= S <= 1.5 * cfg.num_points
-        out = net(img, Q, F, torch.tensor(sc.centre_3), sc.extent, threshold=0.0)
+        out = net(img, Q, F, torch.tensor(sc.centre_3), sc.extent, threshold=0.0, anchor_SA=A)
     assert out["conf"].shape == (2, 96, S)
     M = len(out["b"])
-    assert out["xy"].shape == (M, 2) and out["var"].shape == (M,) and out["points3d"].shape == (M, 3)
+    assert out["xy"].shape == (M, 2) and out["var"].shape == (M, 2) and out["points3d"].shape == (M, 3)
+    assert (out["mconf"][:-1] >= out["mconf"][1:]).all()  # sorted by confidence
     assert torch.allclose(out["conf"].sum(), out["conf"].sum())  # finite
-    assert ((out["xy"] >= 0) & (out["xy"] <= torch.tensor([96.0 + 2, 64.0 + 2]))).all()
+    assert ((out["xy"] >= -4) & (out["xy"] <= torch.tensor([96.0 + 4, 64.0 + 4]))).all()  # centred windows
 
 
 def test_gaussian_features_normalised():

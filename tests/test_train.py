@@ -14,7 +14,9 @@ from stages.train import TrainConfig, Trainer
 
 
 def test_gt_matches_hand_built_scene():
-    K = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
+    from stages.geometry import parse_camera
+
+    K = parse_camera("PINHOLE 160 120 100 100 80 60")
     pose = np.c_[np.eye(3), np.zeros(3)]
     depth = np.full((120, 160), 2.0, np.float32)  # a wall at z = 2
     pts = np.array([
@@ -24,13 +26,113 @@ def test_gt_matches_hand_built_scene():
         [5.0, 0.0, 2.0],     # outside the image
         [0.0, 0.0, -2.0],    # behind the camera
     ])
-    gt = gt_matches(pts, pose, K, (160, 120), (80, 60), depth)
+    gt = gt_matches(pts, pose, K, (80, 60), depth)
     assert list(gt.j_ids) == [0, 2] and gt.num_in_view == 3
     # network image at half size: (80, 60) -> (40, 30), coarse cell (5, 3) of a 10-wide grid
     assert np.allclose(gt.xy[0], [40, 30]) and gt.i_ids[0] == 3 * 10 + 5
     u = (100 * 0.5 / 2.05 + 80) / 2
     v = (100 * 0.2 / 2.05 + 60) / 2
     assert np.allclose(gt.xy[1], [u, v], atol=1e-4) and gt.i_ids[1] == int(v // 8) * 10 + int(u // 8)
+
+
+def test_gt_matches_follow_the_cameras_distortion():
+    """Issue 13 bug: ground truth projected with K only put points where the undistorted camera sees them,
+    while the photo (and PnP) see them through the distortion (here up to ~18 px at the image corners)."""
+    from stages.geometry import parse_camera
+    from stages.geometry.cameras import project
+
+    cam = parse_camera("SIMPLE_RADIAL 640 480 500 320 240 0.2")
+    pose = np.c_[np.eye(3), np.zeros(3)]
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-1.6, 1.6, (200, 2)), np.full(200, 2.5)]
+    depth = np.full((480, 640), 2.5, np.float32)
+    gt = gt_matches(pts, pose, cam, (320, 240), depth)
+    uv, _ = project(cam, pose, pts[gt.j_ids])
+    np.testing.assert_allclose(gt.xy, uv / 2, atol=1e-3)  # the full model, then the resize
+    pinhole = (pts[gt.j_ids, :2] / 2.5 * 500 + [320, 240]) / 2
+    assert np.abs(gt.xy - pinhole).max() > 4  # so a K-only projection is measurably wrong here
+    # an augmentation's affine map moves the targets with the image
+    A = np.array([[0.4, -0.1, 30.0], [0.1, 0.4, -5.0]])
+    ga = gt_matches(pts, pose, cam, (320, 240), depth, net_from_img=A)
+    uva, _ = project(cam, pose, pts[ga.j_ids])
+    np.testing.assert_allclose(ga.xy, uva @ A[:, :2].T + A[:, 2], atol=1e-3)
+    assert ((ga.xy >= 0) & (ga.xy < [320, 240])).all()
+
+
+def test_trainer_filters_gaussians_at_the_models_min_opacity(tiny_synth, tmp_path):
+    """Issue 13 bug: train.py kept opacity >= 0.9 whatever the model config said (inference filters at the
+    config's min_opacity, so training and inference saw different scenes)."""
+    from stages.gaussians import load_gaussians
+
+    g = load_gaussians(tiny_synth / "scene.ply")
+    want = {th: int((g.opacities_N >= th).sum()) for th in (0.5, 0.9)}
+    assert want[0.5] > want[0.9]  # the check below can fail
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = Trainer(TrainConfig(epochs=1), [tiny_synth], tmp_path / "r", model_config=TINY.with_(min_opacity=0.5))
+    assert len(tr.train_scenes[0].gaussians) == want[0.5]
+
+
+def test_soft_coarse_target_and_dustbin_loss_hand_computed():
+    from stages.nets.losses import dustbin_loss, neighbour_targets, soft_coarse_loss
+
+    # a point at (9, 4) in a 3 x 2 grid of 8 px cells: cell (1, 0); neighbours (0, 0) (2, 0) (0, 1) (1, 1) (2, 1)
+    xy, i = torch.tensor([[9.0, 4.0]]), torch.tensor([1])
+    g, cells, w = neighbour_targets(xy, i, (3, 2), sigma=4.0)
+    centres = {c: ((c % 3) * 8 + 4, (c // 3) * 8 + 4) for c in range(6)}
+    raw = {c: np.exp(-((centres[c][0] - 9) ** 2 + (centres[c][1] - 4) ** 2) / 32) for c in range(6)}
+    tot = sum(raw.values())
+    assert sorted(cells.tolist()) == list(range(6)) and g.tolist() == [0] * 6
+    for c, wc in zip(cells.tolist(), w.tolist()):
+        assert wc == pytest.approx(raw[c] / tot, rel=1e-5)
+    assert w[cells.tolist().index(1)] == w.max()  # its own cell weighs most
+    logS = torch.log_softmax(torch.randn(1, 6, 4), 1).requires_grad_()
+    loss = soft_coarse_loss(logS, torch.tensor([0]), i, torch.tensor([2]), xy, (3, 2), 4.0)
+    want = -sum(raw[c] / tot * logS[0, c, 2].item() for c in range(6))
+    assert loss.item() == pytest.approx(want, rel=1e-5)
+    loss.backward()
+    assert logS.grad[0, :, 2].abs().min() > 0 and logS.grad[0, :, 0].abs().max() == 0
+    # dustbin: point 2 is seen (cell 1); points 0, 1, 3 and cells 0, 2..5 are negatives
+    bp, bc = torch.log(torch.tensor([[0.5, 0.25, 0.1, 0.8]])), torch.log(torch.tensor([[0.9, 0.2, 0.5, 0.5, 0.5, 0.5]]))
+    ln = dustbin_loss(bp, bc, torch.tensor([0]), i, torch.tensor([2]))
+    want = (-(np.log(0.5) + np.log(0.25) + np.log(0.8)) / 3 - (np.log(0.9) + 4 * np.log(0.5)) / 5) / 2
+    assert ln.item() == pytest.approx(want, rel=1e-5)
+
+
+def test_lr_schedule_warms_up_and_decays_over_steps_or_minutes():
+    from stages.train import lr_factor
+
+    cfg = TrainConfig(schedule="cosine", warmup_steps=10, final_lr=0.05)
+    assert lr_factor(cfg, 0, 100, 0.0) == pytest.approx(0.1 * 1.0, rel=1e-3)  # warm-up, cosine ~1 at the start
+    assert lr_factor(cfg, 50, 100, 0.0) == pytest.approx(0.05 + 0.95 * 0.5)
+    assert lr_factor(cfg, 100, 100, 0.0) == pytest.approx(0.05)
+    timed = cfg.with_(minutes=10.0)  # the budget is the horizon when it comes first
+    assert lr_factor(timed, 20, 1000, 300.0) == pytest.approx(0.05 + 0.95 * 0.5)
+    assert lr_factor(TrainConfig(schedule="constant", warmup_steps=0), 7, 10, 1e9) == 1.0
+
+
+def test_augmentation_moves_image_and_targets_together():
+    """A bright dot in the photo lands, after the augmentation's warp, where the affine map sends its pixel."""
+    from stages.training.data import augment_affine, warp_image
+
+    cfg = TrainConfig(augment=1.0, aug_zoom=1.3, aug_rotate=10.0)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        img = np.zeros((480, 640, 3), np.uint8)
+        u, v = rng.integers(200, 440), rng.integers(160, 320)
+        img[v - 3:v + 3, u - 3:u + 3] = 255  # a 6 x 6 dot centred on (u, v) (pixel edges at integers)
+        A = augment_affine(cfg, (640, 480), (320, 240), rng)
+        assert not np.allclose(A, [[0.5, 0, 0], [0, 0.5, 0]])
+        out = warp_image(img, A, (320, 240))
+        want = A[:, :2] @ [u, v] + A[:, 2]
+        if not ((want > 4) & (want < [316, 236])).all():
+            continue
+        ys, xs = np.nonzero(out[..., 0] > 0.2)
+        w = out[ys, xs, 0]
+        got = np.array([(xs + 0.5) @ w / w.sum(), (ys + 0.5) @ w / w.sum()])
+        np.testing.assert_allclose(got, want, atol=0.35)
+    plain = augment_affine(cfg.with_(augment=0.0), (640, 480), (320, 240), rng)
+    np.testing.assert_array_equal(plain, [[0.5, 0, 0], [0, 0.5, 0]])
 
 
 def test_losses_hand_computed_and_differentiable():
@@ -51,10 +153,12 @@ def test_losses_hand_computed_and_differentiable():
     assert xy.grad is not None and torch.isfinite(xy.grad).all()
 
 
+# constant learning rate, no warm-up: learning is visible within a few steps
 def make_trainer(scene, run_dir, **kw):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        cfg = TrainConfig(epochs=2, lr=1e-3, val_views=2, checkpoint_every=1000, **kw)
+        cfg = TrainConfig(epochs=2, lr=1e-3, val_views=2, checkpoint_every=1000,
+                          schedule="constant", warmup_steps=0, **kw)
         return Trainer(cfg, [scene], run_dir, model_config=TINY)
 
 
@@ -88,11 +192,11 @@ def test_fit_runs_an_epoch_with_validation_and_checkpoints(tiny_synth, tmp_path)
 
     tr = make_trainer(tiny_synth, tmp_path / "run", batch_size=2)
     tr.cfg.__class__  # frozen config; epochs=2
-    res = tr.fit(max_minutes=None)
+    res = tr.fit()
     assert res["stopped"] == "done" and tr.epoch == 2
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     vals = [x for x in lines if "val" in x]
-    assert len(vals) == 2 and "th0.2" in vals[0]["val"]
+    assert len(vals) == 2 and "th0.3" in vals[0]["val"]
     assert sum("loss" in x for x in lines) == 2 * tr.steps_per_epoch
     assert (tmp_path / "run" / "last.safetensors").exists() and (tmp_path / "run" / "best.safetensors").exists()
     from stages.nets.weights import load_model
@@ -114,7 +218,7 @@ def test_ddp_two_cpu_processes_end_with_identical_weights(tiny_synth, tmp_path):
     env = {**os.environ, "GSVISLOC_DDP_CHECK": "1", "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
            "gsvisloc_cli", "train", "--scenes", str(tiny_synth), "-o", str(run), "--epochs", "1",
-           "--image-size", "160x120", "--lr", "1e-3", "--json", "-q"]
+           "--image-size", "160x120", "--lr", "1e-3", "--batch-size", "1", "--json", "-q"]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout[r.stdout.index("{"):])
@@ -171,7 +275,8 @@ def test_snapshots_and_learning_curve(tiny_synth, tmp_path):
 
     run = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "gsvisloc_cli", "train", "--scenes", str(tiny_synth), "-o", str(run),
-                        "--epochs", "1", "--image-size", "160x120", "--snapshot-minutes", "0.0001", "-q"],
+                        "--epochs", "1", "--image-size", "160x120", "--batch-size", "1", "--snapshot-minutes", "0.0001",
+                        "-q"],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     snaps = sorted((run / "snapshots").glob("step*.safetensors"))
@@ -240,3 +345,24 @@ def test_several_scenes_every_view_once_per_epoch_in_one_scene_batches(tiny_synt
     assert tr.steps_per_epoch == 4
     tr.rank, tr.world = 1, 2  # a second rank's share: every other piece
     assert tr._epoch_batches(0) == tr._epoch_batches(0, this_rank=False)[1::2]
+
+
+def test_cli_set_overrides_training_and_model_settings(tiny_synth, tmp_path):
+    """`--set KEY=VALUE` reaches the training config and the model config (recorded in the checkpoint); an
+    unknown key is bad input."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from gsvisloc_cli.app import app
+
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(run), "--image-size", "160x120",
+                                 "--minutes", "0", "--set", "coarse_target=exact", "--set", "dustbin=false",
+                                 "--set", "num_points=150", "--set", "num_gaussians=2000", "-q"])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((run / "last.json").read_text())
+    assert meta["train"]["config"]["coarse_target"] == "exact" and meta["train"]["global_step"] == 1
+    assert meta["model"]["dustbin"] is False and meta["model"]["num_points"] == 150
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "b"), "--set", "nope=1"])
+    assert r.exit_code == 2 and "not a training or model setting" in r.output

@@ -1,10 +1,14 @@
 """Ground-truth 3D-2D matches for training (paper 3.3), occlusion-aware.
 
-The encoder's points Q are projected with the ground-truth pose into the network image (intrinsics scaled by
-(W_net / W, H_net / H)); a point is a positive when it is in front of the camera, inside the image, and its
-camera z agrees with the z-depth rendered from the full 3DGS at that pose within
-max(rel_tol * depth, abs_tol) (points behind a surface are hidden). M_gt(i, j) = 1 when Q_j falls in the
-8 x 8 coarse cell i: a point matches at most one cell, a cell many points.
+The encoder's points Q are projected with the ground-truth pose through the view's full camera model
+(distortion included, as PnP sees it), then mapped into the network image by ``net_from_img``: the 2 x 3
+affine map from original-image pixels to network pixels (the plain resize (W_net / W, H_net / H) by default;
+a crop, zoom or rotation of the training augmentation otherwise). A point is a positive when it is in front of
+the camera, inside the original and the network image, and its camera z agrees with the z-depth rendered from
+the full 3DGS at that pose within max(rel_tol * depth, abs_tol) (points behind a surface are hidden). The depth
+maps are pinhole renders (distorted models render their pinhole part), so the depth is looked up at the pinhole
+projection. M_gt(i, j) = 1 when Q_j falls in the 8 x 8 coarse cell i: a point matches at most one cell, a cell
+many points.
 """
 from __future__ import annotations
 
@@ -21,24 +25,37 @@ class GTMatches:
     num_in_view: int    # points in front and inside the image, before the occlusion test
 
 
-def gt_matches(points_S3: np.ndarray, cam_from_world_34: np.ndarray, K_orig: np.ndarray, orig_wh: tuple[int, int],
-               net_wh: tuple[int, int], depth_HW: np.ndarray, rel_tol: float = 0.05, abs_tol: float = 0.0,
-               stride: int = 8) -> GTMatches:
-    W, H = orig_wh
+def resize_affine(orig_wh: tuple[int, int], net_wh: tuple[int, int]) -> np.ndarray:
+    """The 2 x 3 map original pixels -> network pixels of a plain resize (edges at integers in both)."""
+    (W, H), (Wn, Hn) = orig_wh, net_wh
+    return np.array([[Wn / W, 0.0, 0.0], [0.0, Hn / H, 0.0]])
+
+
+def gt_matches(points_S3: np.ndarray, cam_from_world_34: np.ndarray, camera, net_wh: tuple[int, int],
+               depth_HW: np.ndarray, rel_tol: float = 0.05, abs_tol: float = 0.0, stride: int = 8,
+               net_from_img: np.ndarray | None = None) -> GTMatches:
+    from ..geometry.cameras import project
+
+    W, H = int(camera.width), int(camera.height)
     Wn, Hn = net_wh
+    A = resize_affine((W, H), net_wh) if net_from_img is None else np.asarray(net_from_img, np.float64)
     R, t = cam_from_world_34[:, :3], cam_from_world_34[:, 3]
     Xc = points_S3.astype(np.float64) @ R.T + t  # (S, 3)
     z = Xc[:, 2]
     front = z > 1e-2
-    uv = np.full((len(z), 2), -1.0)
-    uv[front] = (Xc[front] @ K_orig.T)[:, :2] / z[front, None]  # original pixels, edges at integers
-    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    ij = np.floor(uv[inside]).astype(np.int64)
+    uv, _ = project(camera, cam_from_world_34, points_S3)  # original pixels through the full model
+    uv[~front] = -1.0
+    xy_all = uv @ A[:, :2].T + A[:, 2]
+    inside = front & np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    inside &= (xy_all[:, 0] >= 0) & (xy_all[:, 0] < Wn) & (xy_all[:, 1] >= 0) & (xy_all[:, 1] < Hn)
+    K = np.asarray(camera.calibration_matrix(), np.float64)
+    pin = (Xc[inside] @ K.T)[:, :2] / z[inside, None]  # where the (pinhole) depth render shows the point
+    ij = np.clip(np.floor(pin).astype(np.int64), 0, [depth_HW.shape[1] - 1, depth_HW.shape[0] - 1])
     d = depth_HW[ij[:, 1], ij[:, 0]].astype(np.float64)
     visible = np.zeros(len(z), bool)
     visible[np.flatnonzero(inside)] = (d > 0) & (np.abs(z[inside] - d) <= np.maximum(rel_tol * d, abs_tol))
     j = np.flatnonzero(visible)
-    xy = uv[j] * np.array([Wn / W, Hn / H])
+    xy = xy_all[j]
     wc = Wn // stride
     cells = np.floor(xy / stride).astype(np.int64)
     cells = np.minimum(cells, [wc - 1, Hn // stride - 1])

@@ -23,15 +23,23 @@ def sine_encoding_2d(dim: int, h: int, w: int, device=None) -> torch.Tensor:
 
 
 class PointEncoding(nn.Module):
-    """Learned encoding of xyz normalised by the scene's robust bounds: MLP((xyz - centre) / extent)."""
+    """Learned encoding of xyz normalised by the scene's robust bounds: MLP((xyz - centre) / extent), or with
+    ``fourier`` > 0 bands MLP([x, sin(2^k pi x), cos(2^k pi x)] for k < bands), whose high frequencies let the
+    MLP tell apart points a voxel apart (a plain MLP of xyz learns such fine detail slowly: spectral bias)."""
 
-    def __init__(self, dim: int, hidden: int = 64):
+    def __init__(self, dim: int, hidden: int = 64, fourier: int = 0):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
+        self.fourier = fourier
+        self.register_buffer("freqs", (2.0 ** torch.arange(fourier)) * math.pi, persistent=False)
+        self.mlp = nn.Sequential(nn.Linear(3 + 6 * fourier, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
                                  nn.ReLU(inplace=True), nn.Linear(hidden, dim))
 
     def forward(self, xyz_N3: torch.Tensor, centre_3: torch.Tensor, extent: float) -> torch.Tensor:
-        return self.mlp((xyz_N3 - centre_3) / extent)  # (N, dim)
+        x = (xyz_N3 - centre_3) / extent
+        if self.fourier:
+            a = (x[:, :, None] * self.freqs).flatten(1)  # (N, 3 * bands)
+            x = torch.cat([x, torch.sin(a), torch.cos(a)], 1)
+        return self.mlp(x)  # (N, dim)
 
 
 def linear_attention(q, k, v, eps: float = 1e-6):

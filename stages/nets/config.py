@@ -33,6 +33,15 @@ class ModelConfig:
     threshold: float = 0.3   # theta_c
     window: int = 5          # fine window w
     fine_heads: int = 4
+    # matcher design (issue 13). The defaults are the first design, so that checkpoints written before these
+    # fields existed load as they were trained; both presets set the current design.
+    anchor: str = "centroid"     # a scene point's 3D position: centroid (of its last-stage voxel) | gaussian
+    #                              (the real Gaussian nearest to it: what the image shows, for GT and PnP)
+    fine_query: str = "coarse"   # fine heatmap query: coarse (the aligned coarse token) | anchor (+ the
+    #                              anchor Gaussian's own first-stage KPConv feature)
+    window_origin: str = "corner"  # fine window placement: corner (starts at the cell's corner) | centre
+    dustbin: bool = False        # a learned "no match" row and column in both softmaxes of the dual-softmax
+    pe_bands: int = 0            # Fourier bands of the 3D positional encoding (0: an MLP of xyz, the first design)
     # ablations (paper Table 5); the defaults are the full model
     scene_encoder: str = "kpconv"  # kpconv | linear: one nn.Linear(57, C_c) on sampled Gaussians, no KPConv
     align: bool = True       # False: no positional encodings, no attention; dual-softmax on the encoder outputs
@@ -43,6 +52,12 @@ class ModelConfig:
             raise ValueError(f"scene_encoder {self.scene_encoder!r}: expected one of {', '.join(SCENE_ENCODERS)}")
         if self.attn_backend not in ("full", "linear"):
             raise ValueError(f"attn_backend {self.attn_backend!r}: expected 'full' or 'linear'")
+        for k, ok in (("anchor", ("centroid", "gaussian")), ("fine_query", ("coarse", "anchor")),
+                      ("window_origin", ("corner", "centre"))):
+            if getattr(self, k) not in ok:
+                raise ValueError(f"{k} {getattr(self, k)!r}: expected one of {', '.join(ok)}")
+        if self.fine_query == "anchor" and self.anchor != "gaussian":
+            raise ValueError("fine_query 'anchor' needs anchor 'gaussian'")
         if self.image_width % 8 or self.image_height % 8:
             raise ValueError(f"image size {self.image_width}x{self.image_height} must be a multiple of 8")
         if self.coarse_dim % self.attn_heads or self.fine_dim % self.fine_heads:
@@ -74,15 +89,23 @@ class ModelConfig:
         return replace(self, **changes)
 
 
+# the current matcher design (issue 13, EXPERIMENTS.md): real-Gaussian anchors, anchor-aware fine queries,
+# centred fine windows, a Fourier 3D positional encoding (dustbins were tried: they slowed learning, so are off)
+DESIGN = dict(anchor="gaussian", fine_query="anchor", window_origin="centre", pe_bands=6)
+
 PRESETS = {
     # the paper's numbers (section 4, implementation details)
-    "paper": ModelConfig(),
+    "paper": ModelConfig(**DESIGN),
     # sized for a 2-core CPU: a smaller backbone (convformer_s18: 0.09 s vs 0.74 s for b36 at 480x480 here),
     # half the widths, 20K instead of 100K Gaussians and a quarter of the scene tokens, 2 instead of 4
-    # (self, cross) pairs, linear attention
-    "cpu": ModelConfig(name="cpu", backbone="convformer_s18", coarse_dim=256, fine_dim=64, num_gaussians=20_000,
+    # (self, cross) pairs, linear attention, queries at 320 x 240 (4:3 like most photos) instead of 480 x 480,
+    # an 8-wide fine window (centred: it reaches half of each neighbour cell; the paper's odd 5 cannot be),
+    # and theta_c = 0 (every mutual nearest neighbour goes to RANSAC: within 30 CPU-minutes the confidences of
+    # correct matches stay near 1e-3, so the paper's 0.3 would keep none; EXPERIMENTS.md)
+    "cpu": ModelConfig(name="cpu", backbone="convformer_s18", image_width=320, image_height=240, coarse_dim=256, fine_dim=64, num_gaussians=20_000,
                        kp_dims=(64, 128, 256), kp_groups=16, num_points=2048, max_neighbors=(24, 24, 24),
-                       attn_heads=8, attn_pairs=2, attn_backend="linear", fine_heads=4),
+                       attn_heads=8, attn_pairs=2, attn_backend="linear", fine_heads=4, window=8, threshold=0.0,
+                       **DESIGN),
 }
 
 

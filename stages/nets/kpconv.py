@@ -124,7 +124,8 @@ class ResidualBlock(nn.Module):
 class KPFCNNEncoder(nn.Module):
     """Three KPConv stages with ``dims`` output channels, downsampling between stages (paper: 128/256/512).
 
-    Returns the features of the last stage's points: (N_g, dims[-1]).
+    Returns the features of the last stage's points (N_g, dims[-1]) and of the first stage's, one per input
+    Gaussian (N_0, dims[0]).
     """
 
     def __init__(self, in_dim: int, dims: tuple[int, int, int] = (128, 256, 512), groups: int = 32):
@@ -137,12 +138,13 @@ class KPFCNNEncoder(nn.Module):
                                  ResidualBlock(c3, c3, groups)])
 
     def forward(self, feats_NC: torch.Tensor, points: list[torch.Tensor], neighbors: list[torch.Tensor],
-                pools: list[torch.Tensor], lengths: list[list[int]], radii: list[float]) -> torch.Tensor:
+                pools: list[torch.Tensor], lengths: list[list[int]], radii: list[float]
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         p, nb, pl, ln, r = points, neighbors, pools, lengths, radii
         x = self.s1[0](p[0], p[0], nb[0], feats_NC, r[0], ln[0])
-        x = self.s1[1](p[0], p[0], nb[0], x, r[0], ln[0], ln[0])  # (N0, c1)
+        x = x1 = self.s1[1](p[0], p[0], nb[0], x, r[0], ln[0], ln[0])  # (N0, c1)
         for s, blocks in ((1, self.s2), (2, self.s3)):
             x = blocks[0](p[s], p[s - 1], pl[s - 1], x, r[s - 1], ln[s], ln[s - 1])  # pool to stage s
             for blk in blocks[1:]:
                 x = blk(p[s], p[s], nb[s], x, r[s], ln[s], ln[s])
-        return x  # (N_g, c3)
+        return x, x1  # (N_g, c3), (N0, c1)

@@ -1,11 +1,18 @@
 """GSVisLoc: KPConv scene encoder + ConvFormer image encoder, 3D-2D alignment, coarse and fine matching.
 
 What each step adds (B images, L = H/8 * W/8 image tokens, S = N_g scene tokens):
-  encode_scene  Gaussians (N, 57 features) -> points Q (S, 3), features F_s (S, C_c)   [query-independent]
+  encode_scene  Gaussians (N, 57 features) -> points Q (S, 3), features F_s (S, C_c), and with
+                fine_query="anchor" each point's anchor feature A (S, C_1)                [query-independent]
   image         image (B, 3, H, W) -> coarse (B, C_c, H/8, W/8) + 2D sine PE, fine (B, C_f, H/2, W/2)
   align         (B, L, C_c), (B, S, C_c) + learned PE of normalised xyz -> aligned tokens, same shapes
   coarse        dual-softmax confidence (B, L, S), mutual nearest neighbours >= theta_c -> (b, i, j)
-  fine          per match: w x w window self-attention, heatmap -> expected xy (M, 2) and variance (M,)
+  fine          per match: w x w window self-attention, heatmap -> expected xy (M, 2) and variance (M, 2)
+
+Anchors (``anchor="gaussian"``): a last-stage point stands for a voxel of ~N/N_g Gaussians; its 3D position is
+that of the real Gaussian nearest to the voxel's centroid (its anchor), because the centroid is nowhere in the
+image while a Gaussian is drawn where it projects. The anchor's position is used for ground truth, the fine
+target, the positional encoding and PnP; with ``fine_query="anchor"`` the fine heatmap's query also gets the
+anchor's first-stage KPConv feature (its own attributes and neighbourhood at the finest radius).
 
 Ablations (paper Table 5, ``ModelConfig.scene_encoder`` / ``align``); the modules an ablation removes are not
 created, so its checkpoint holds only the weights it uses:
@@ -34,7 +41,7 @@ from .pointops import Pyramid, build_pyramid, voxel_for_count
 
 IN_DIM = 1 + 1 + 48 + 4 + 3  # constant, opacity, SH (degree 3, zero-padded), quaternion, log-scale
 CELL = 8  # coarse stride
-CELL_VARIANCE = 2 * CELL ** 2 / 12.0  # x + y variance of a point uniform in a coarse cell (image pixels^2)
+CELL_VARIANCE = CELL ** 2 / 12.0  # per-axis variance of a point uniform in a coarse cell (image pixels^2)
 
 
 def gaussian_features(g: Gaussians, voxel0: float) -> np.ndarray:
@@ -62,6 +69,7 @@ class SceneInput:
     centre_3: np.ndarray   # robust centre of the means (1st/99th percentile box)
     extent: float          # diagonal of that box: the unit of the 3D positional encoding
     sample_ids: np.ndarray | None = None  # scene_encoder="linear": the sampled Gaussians (rows of stage 0)
+    anchor_ids: np.ndarray | None = None  # anchor="gaussian": each last-stage point's anchor (rows of stage 0)
 
     def torch(self, device) -> dict:
         T = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
@@ -70,6 +78,8 @@ class SceneInput:
                  pools=[T(x) for x in p.pools], lengths=[x.tolist() for x in p.lengths], radii=list(p.radii))
         if self.sample_ids is not None:
             d["sample_ids"] = T(self.sample_ids)
+        if self.anchor_ids is not None:
+            d["anchor_ids"] = T(self.anchor_ids)
         return d
 
 
@@ -98,7 +108,13 @@ def prepare_scene(g: Gaussians, cfg: ModelConfig, seed: int = 0) -> SceneInput:
     lo, hi = np.percentile(g.means_N3, [1, 99], axis=0)
     extent = float(np.linalg.norm(hi - lo)) or 1.0
     ids = sample_gaussians(pyr) if cfg.scene_encoder == "linear" else None
-    return SceneInput(gaussian_features(g, pyr.voxels[0]), pyr, ((lo + hi) / 2).astype(np.float32), extent, ids)
+    anchors = None
+    if cfg.anchor == "gaussian" and cfg.scene_encoder == "kpconv":
+        from scipy.spatial import cKDTree
+
+        anchors = cKDTree(pyr.points[0]).query(pyr.points[-1], k=1)[1].astype(np.int64)
+    return SceneInput(gaussian_features(g, pyr.voxels[0]), pyr, ((lo + hi) / 2).astype(np.float32), extent, ids,
+                      anchors)
 
 
 class GSVisLoc(nn.Module):
@@ -117,21 +133,35 @@ class GSVisLoc(nn.Module):
         else:  # ablation: a single linear layer from a Gaussian's features to C_c
             self.scene_encoder = nn.Linear(IN_DIM, cfg.coarse_dim)
         if cfg.align:
-            self.point_pe = PointEncoding(cfg.coarse_dim)
+            self.point_pe = PointEncoding(cfg.coarse_dim, fourier=cfg.pe_bands)
             self.aligner = Aligner(cfg.coarse_dim, cfg.attn_heads, cfg.attn_pairs, cfg.attn_backend)
-        self.coarse = CoarseMatching(cfg.coarse_dim, cfg.temperature, cfg.threshold)
-        self.fine = FineMatching(cfg.coarse_dim, cfg.fine_dim, cfg.window, cfg.fine_heads) if cfg.fine_level else None
+        self.coarse = CoarseMatching(cfg.coarse_dim, cfg.temperature, cfg.threshold, cfg.dustbin)
+        self.fine = None
+        if cfg.fine_level:
+            anchor_dim = cfg.kp_dims[0] if self.uses_anchor_features else 0
+            self.fine = FineMatching(cfg.coarse_dim, cfg.fine_dim, cfg.window, cfg.fine_heads, cfg.window_origin,
+                                     anchor_dim)
 
-    def encode_scene(self, scene: SceneInput) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> points Q (S, 3), features F_s (S, C_c) of one scene."""
+    @property
+    def uses_anchor_features(self) -> bool:
+        c = self.cfg
+        return c.fine_level and c.fine_query == "anchor" and c.scene_encoder == "kpconv"
+
+    def encode_scene(self, scene: SceneInput) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """-> points Q (S, 3), features F_s (S, C_c) and anchor features (S, C_1) or None, of one scene."""
         t = scene.torch(next(self.parameters()).device)
         if self.cfg.scene_encoder == "linear":
             if "sample_ids" not in t:
                 raise ValueError("this SceneInput has no sampled Gaussians: prepare it with the model's config")
             ids = t["sample_ids"]
-            return t["points"][0][ids], self.scene_encoder(t["feats"][ids])
-        f = self.scene_encoder(t["feats"], t["points"], t["neighbors"], t["pools"], t["lengths"], t["radii"])
-        return t["points"][-1], self.scene_proj(f)
+            return t["points"][0][ids], self.scene_encoder(t["feats"][ids]), None
+        f, f1 = self.scene_encoder(t["feats"], t["points"], t["neighbors"], t["pools"], t["lengths"], t["radii"])
+        if self.cfg.anchor == "centroid":
+            return t["points"][-1], self.scene_proj(f), None
+        if "anchor_ids" not in t:
+            raise ValueError("this SceneInput has no anchors: prepare it with the model's config")
+        a = t["anchor_ids"]
+        return t["points"][0][a], self.scene_proj(f), (f1[a] if self.uses_anchor_features else None)
 
     def align(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
               centre_3: torch.Tensor, extent: float):
@@ -152,28 +182,39 @@ class GSVisLoc(nn.Module):
         return img, pts, fine, wc
 
     def forward(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
-                centre_3: torch.Tensor, extent: float, threshold: float | None = None) -> dict:
-        """Match B images against one encoded scene. Coordinates are network-image pixels (edges at integers)."""
+                centre_3: torch.Tensor, extent: float, threshold: float | None = None,
+                anchor_SA: torch.Tensor | None = None) -> dict:
+        """Match B images against one encoded scene. Coordinates are network-image pixels (edges at integers);
+        matches come sorted by decreasing confidence."""
+        if self.uses_anchor_features and anchor_SA is None:
+            raise ValueError("this model's fine level needs the scene's anchor features (encode_scene's third output)")
         img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent)
         conf, b, i, j, mconf = self.coarse(img, pts, threshold=threshold)
-        xy, var = self.locate(fine, pts[b, j], b, i, wc)
+        order = torch.argsort(mconf, descending=True, stable=True)
+        b, i, j, mconf = b[order], i[order], j[order], mconf[order]
+        xy, var = self.locate(fine, pts[b, j], b, i, wc, None if anchor_SA is None else anchor_SA[j])
         return dict(conf=conf, b=b, i=i, j=j, mconf=mconf, xy=xy, var=var, points3d=points_S3[j])
 
-    def forward_train(self, image_B3HW, points_S3, feats_SC, centre_3, extent, gt_b, gt_i, gt_j, fine_b=None,
-                      fine_i=None, fine_j=None) -> dict:
-        """Training pass: log dual-softmax confidence (B, L, S) for the coarse loss, and the fine heads run at
+    def forward_train(self, image_B3HW, points_S3, feats_SC, centre_3, extent, fine_b=None, fine_i=None,
+                      fine_j=None, anchor_SA=None) -> dict:
+        """Training pass: log dual-softmax confidence (B, L, S) for the coarse loss (with dustbins: also the
+        dustbin log-probabilities ``log_bin_pts`` (B, S) and ``log_bin_cells`` (B, L)), and the fine heads run at
         the given (ground-truth) pairs, so that the fine level learns before the coarse level is any good."""
         img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent)
-        out = dict(log_conf=self.coarse.log_confidence(img, pts))
+        lc = self.coarse.log_confidence(img, pts)
+        out = dict(log_conf=lc) if isinstance(lc, torch.Tensor) else \
+            dict(log_conf=lc[0], log_bin_pts=lc[1], log_bin_cells=lc[2])
         if fine_b is not None and len(fine_b) and self.fine is not None:
-            out["xy"], out["var"] = self.fine(fine, pts[fine_b, fine_j], fine_b, fine_i, wc)
+            out["xy"], out["var"] = self.fine(fine, pts[fine_b, fine_j], fine_b, fine_i, wc,
+                                              None if anchor_SA is None else anchor_SA[fine_j])
         return out
 
     def locate(self, fine_BCHW: torch.Tensor | None, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,
-               i_ids: torch.Tensor, coarse_w: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> xy (M, 2) and variance (M,) of each coarse match (network-image pixels): the fine level's, or the
-        cell centre for a coarse-only model."""
+               i_ids: torch.Tensor, coarse_w: int, anchor_MA: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> xy (M, 2) and per-axis variance (M, 2) of each coarse match (network-image pixels): the fine
+        level's, or the cell centre for a coarse-only model."""
         if self.fine is not None:
-            return self.fine(fine_BCHW, pts_feat_MC, b_ids, i_ids, coarse_w)
+            return self.fine(fine_BCHW, pts_feat_MC, b_ids, i_ids, coarse_w, anchor_MA)
         xy = torch.stack([i_ids % coarse_w, i_ids // coarse_w], -1).to(pts_feat_MC.dtype) * CELL + CELL / 2
-        return xy, torch.full((len(i_ids),), CELL_VARIANCE, dtype=xy.dtype, device=xy.device)
+        return xy, torch.full((len(i_ids), 2), CELL_VARIANCE, dtype=xy.dtype, device=xy.device)

@@ -1,0 +1,146 @@
+#!/usr/bin/env python3
+"""What the learned matcher gets right, level by level, on a scene's held-out views (no refinement).
+
+    python3 scripts/diagnose_matcher.py RUN/last.safetensors --scene room101 [--views 10] [--json out.json]
+
+For each test view (evenly spaced, at most --views), with the ground-truth pose and a depth render:
+- fine level on ground-truth cells: median error of the fine expectation against the projected point, beside
+  the error of the plain cell centre, and the median heatmap variance (per axis; a uniform 8 px cell is 5.3);
+- coarse level: of the mutual nearest neighbours at theta = 0 and at the model's theta_c, the share in the exact
+  cell and within one cell, their median confidence for correct (exact cell) and wrong (> 1 cell off) matches;
+- PnP on the network's matches at the model's theta_c with a few thresholds (network pixels x resize factor):
+  median cm / deg and recall at 5 cm / 5 deg.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def run() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("model", type=Path)
+    p.add_argument("--scene", type=Path, required=True)
+    p.add_argument("--views", type=int, default=10)
+    p.add_argument("--threshold", type=float, default=None, help="theta_c (default: the model's)")
+    p.add_argument("--pnp-net-px", default="4,6,8,12", help="PnP thresholds to try, network pixels")
+    p.add_argument("--topk", default="", help="also PnP on each point's best cell, top K by confidence (e.g. 300,1000)")
+    p.add_argument("--json", type=Path)
+    a = p.parse_args()
+
+    import torch
+
+    from stages.data.gt import gt_matches
+    from stages.data.scenes import load_scene_data
+    from stages.evaluate import pose_errors
+    from stages.nets.matching import mutual_nearest
+    from stages.nets.model import prepare_scene
+    from stages.nets.weights import load_model
+    from stages.pnp import PnPConfig, solve
+    from stages.training.config import TrainConfig
+    from stages.training.data import load_train_scene, load_view, view_depth
+
+    net, _ = load_model(a.model, "cpu")
+    net.eval()
+    cfg = net.cfg
+    th_model = cfg.threshold if a.threshold is None else a.threshold
+    W, H = cfg.image_width, cfg.image_height
+    wc = W // 8
+    s = load_train_scene(load_scene_data(a.scene), cfg.min_opacity)
+    if s.full is None:  # depth of the test views is rendered from the full 3DGS
+        from stages.gaussians import load_gaussians
+
+        s.full = load_gaussians(s.data.ply)
+    sc = prepare_scene(s.gaussians, cfg, seed=0)
+    cache = Path(tempfile.mkdtemp(prefix="diag_"))
+    net_px = [float(x) for x in a.pnp_net_px.split(",")]
+    a.topk = [int(x) for x in a.topk.split(",") if x]
+    rows, pnp = [], {x: [] for x in net_px}
+    with torch.no_grad():
+        Q, F, anchor = net.encode_scene(sc)
+        q_np = Q.numpy()
+        views = s.data.test
+        idx = np.unique(np.linspace(0, len(views) - 1, min(a.views, len(views))).astype(int))
+        for vi in idx:
+            v = views[vi]
+            gt = gt_matches(q_np, v.cam_from_world, v.camera, (W, H), view_depth(cache, s, v), 0.05,
+                            sc.pyramid.voxels[-1])
+            img, _ = load_view(TrainConfig(), v, (W, H), None)
+            x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None]
+            aimg, pts, fine, wcc = net.align(x, Q, F, torch.as_tensor(sc.centre_3), sc.extent)
+            conf = net.coarse.confidence(aimg, pts)
+            r = {"view": v.name, "num_gt": int(len(gt.j_ids))}
+            # fine level at ground-truth cells
+            bi = torch.zeros(len(gt.i_ids), dtype=torch.long)
+            gi, gj = torch.as_tensor(gt.i_ids), torch.as_tensor(gt.j_ids)
+            xy, var = net.locate(fine, pts[bi, gj], bi, gi, wcc, None if anchor is None else anchor[gj])
+            centre = np.stack([gt.i_ids % wc, gt.i_ids // wc], 1) * 8 + 4
+            r["fine_err_px"] = float(np.median(np.linalg.norm(xy.numpy() - gt.xy, axis=1)))
+            r["centre_err_px"] = float(np.median(np.linalg.norm(centre - gt.xy, axis=1)))
+            r["fine_var_px2"] = float(np.median(var.numpy().reshape(len(gt.i_ids), -1).mean(1)))
+            # coarse level
+            true_cell = np.full(len(q_np), -1)
+            true_cell[gt.j_ids] = gt.i_ids
+            for name, th in (("th0", 0.0), ("model", th_model)):
+                b, i, j = mutual_nearest(conf, th)
+                i, j = i.numpy(), j.numpy()
+                t = true_cell[j]
+                dist = np.where(t >= 0, np.maximum(abs(i % wc - t % wc), abs(i // wc - t // wc)), 99)
+                c = conf[0, i, j].numpy()
+                r[name] = {"matches": int(len(i)), "exact": float(np.mean(dist == 0)) if len(i) else 0.0,
+                           "within1": float(np.mean(dist <= 1)) if len(i) else 0.0,
+                           "conf_exact": float(np.median(c[dist == 0])) if (dist == 0).any() else None,
+                           "conf_wrong": float(np.median(c[dist > 1])) if (dist > 1).any() else None}
+            # PnP at the model's threshold
+            b, i, j = mutual_nearest(conf, th_model)
+            xy, _ = net.locate(fine, pts[b, j], b, i, wcc, None if anchor is None else anchor[j])
+            sx, sy = v.camera.width / W, v.camera.height / H
+            kp = xy.numpy() * [sx, sy]
+            for px in net_px:
+                res = solve(kp, q_np[j.numpy()], v.camera, PnPConfig(max_error=px * max(sx, sy)))
+                pnp[px].append(pose_errors(res.cam_from_world, v.cam_from_world) if res.success else (np.inf, np.inf))
+            # each visible-candidate point's best cell, the top K by confidence (instead of mutual NN)
+            for k in a.topk:
+                best = conf[0].max(0)  # over cells, per point
+                jj = torch.argsort(best.values, descending=True)[:k]
+                ii = best.indices[jj]
+                bb = torch.zeros_like(jj)
+                xy, _ = net.locate(fine, pts[bb, jj], bb, ii, wcc, None if anchor is None else anchor[jj])
+                for px in net_px:
+                    res = solve(xy.numpy() * [sx, sy], q_np[jj.numpy()], v.camera, PnPConfig(max_error=px * max(sx, sy)))
+                    pnp.setdefault(f"top{k}@{px:g}", []).append(
+                        pose_errors(res.cam_from_world, v.cam_from_world) if res.success else (np.inf, np.inf))
+            rows.append(r)
+            print(f"{v.name}: gt {r['num_gt']}, fine {r['fine_err_px']:.2f} px (centre {r['centre_err_px']:.2f}), "
+                  f"var {r['fine_var_px2']:.1f}; MNN@0 {r['th0']['matches']} ({100 * r['th0']['exact']:.0f}% exact, "
+                  f"{100 * r['th0']['within1']:.0f}% <=1), MNN@{th_model:g} {r['model']['matches']} "
+                  f"({100 * r['model']['exact']:.0f}% exact, {100 * r['model']['within1']:.0f}% <=1)", flush=True)
+    med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
+    summary = {"model": str(a.model), "scene": str(a.scene), "threshold": th_model, "views": len(rows),
+               "fine_err_px": med("fine_err_px"), "centre_err_px": med("centre_err_px"),
+               "fine_var_px2": med("fine_var_px2")}
+    for name in ("th0", "model"):
+        summary[name] = {k: float(np.mean([r[name][k] for r in rows])) for k in ("matches", "exact", "within1")}
+        for k in ("conf_exact", "conf_wrong"):
+            vals = [r[name][k] for r in rows if r[name][k] is not None]
+            summary[name][k] = float(np.median(vals)) if vals else None
+    summary["pnp"] = {}
+    for px, e in pnp.items():
+        t = np.array([x[0] for x in e]) * 100
+        d = np.array([x[1] for x in e])
+        summary["pnp"][px if isinstance(px, str) else f"{px:g}px"] = {"median_cm": float(np.median(t)), "median_deg": float(np.median(d)),
+                                       "recall_5cm_5deg": float(np.mean((t < 5) & (d < 5)))}
+    print(json.dumps(summary, indent=1))
+    if a.json:
+        a.json.write_text(json.dumps({"summary": summary, "views": rows}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    run()

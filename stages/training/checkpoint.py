@@ -1,0 +1,99 @@
+"""Checkpoints of a training run: weights (safetensors + JSON), optimizer state (safetensors), the position in
+the run; snapshots for learning curves; starting from another model's weights. Nothing is pickled."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..errors import InputError
+from .config import TrainConfig, trajectory
+
+# settings of the model config that change inference only, never a weight: a checkpoint that differs in them
+# still fine-tunes or resumes (its value is replaced by the run's)
+INFERENCE_ONLY = ("threshold", "image_width", "image_height")
+
+
+def save(tr, tag: str = "last") -> Path | None:
+    if tr.rank != 0:
+        return None
+    from safetensors.torch import save_file
+
+    from ..artifacts import atomic_path
+    from ..nets.weights import save_model
+
+    tr.run_dir.mkdir(parents=True, exist_ok=True)
+    st = tr.opt.state_dict()
+    tensors = {f"{i}.{k}": v.detach().cpu().contiguous() for i, d in st["state"].items() for k, v in d.items()
+               if hasattr(v, "detach")}
+    with atomic_path(tr.run_dir / f"{tag}_optim.safetensors") as tmp:
+        save_file(tensors, str(tmp))
+    groups = [{k: v for k, v in g.items() if k != "params"} | {"params": g["params"]} for g in st["param_groups"]]
+    return save_model(tr.model, tr.run_dir / f"{tag}.safetensors", extra={
+        "train": {"config": tr.cfg.to_json(), "epoch": tr.epoch, "step_in_epoch": tr.step_in_epoch,
+                  "global_step": tr.global_step, "best": tr.best, "train_seconds": tr.train_seconds,
+                  "param_groups": groups}})
+
+
+def _same_architecture(saved, mcfg) -> bool:
+    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY}
+    return saved.with_(**keep) == mcfg
+
+
+def resume(tr, tag: str = "last") -> bool:
+    import torch
+    from safetensors.torch import load_file
+
+    from ..nets.config import ModelConfig
+    from ..nets.weights import load_model
+
+    path = tr.run_dir / f"{tag}.safetensors"
+    if not path.is_file():
+        return False
+    meta = json.loads(path.with_suffix(".json").read_text())["train"]
+    saved_model = ModelConfig.from_json(json.loads(path.with_suffix(".json").read_text())["model"])
+    if trajectory(TrainConfig.from_json(meta["config"])) != trajectory(tr.cfg) or saved_model != tr.mcfg:
+        raise InputError("the run folder was made with other training settings; use another -o or the same "
+                         "flags", tr.run_dir)
+    model, _ = load_model(path, tr.device)
+    tr.model.load_state_dict(model.state_dict())
+    tensors = load_file(str(tr.run_dir / f"{tag}_optim.safetensors"))
+    state: dict = {}
+    for key, v in tensors.items():
+        i, k = key.split(".", 1)
+        state.setdefault(int(i), {})[k] = v
+    tr.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    tr.epoch, tr.step_in_epoch = meta["epoch"], meta["step_in_epoch"]
+    tr.global_step, tr.best = meta["global_step"], meta["best"]
+    tr.train_seconds = float(meta.get("train_seconds", 0.0))
+    torch.manual_seed(tr.cfg.seed + tr.global_step)
+    return True
+
+
+def init_weights(tr, path: Path) -> None:
+    """Start from a trained model's weights (fine-tuning; a fresh optimizer). Its architecture must be the
+    run's: the same config apart from inference settings (INFERENCE_ONLY), which no weight depends on."""
+    from ..artifacts import sha256_file
+    from ..nets.config import ModelConfig
+    from ..nets.weights import checkpoint_paths, load_model, read_model_json
+
+    saved = ModelConfig.from_json(read_model_json(path))
+    if not _same_architecture(saved, tr.mcfg):
+        keep = {k: getattr(tr.mcfg, k) for k in INFERENCE_ONLY}
+        diff = sorted(k for k, v in saved.with_(**keep).to_json().items() if tr.mcfg.to_json().get(k) != v)
+        raise InputError(f"--init-from: the checkpoint's model differs from this run's ({', '.join(diff)})", path)
+    digest = sha256_file(checkpoint_paths(path)[0])
+    if tr.cfg.init_from != digest:
+        raise InputError("--init-from: the config records another checkpoint", path)
+    model, _ = load_model(path, tr.device)
+    tr.model.load_state_dict(model.state_dict())
+
+
+def snapshot(tr) -> Path | None:
+    """Weights only, as ``snapshots/step{N}.safetensors`` (+ JSON with the training minutes): the points of a
+    learning curve (scripts/learning_curve.py)."""
+    if tr.rank != 0:
+        return None
+    from ..nets.weights import save_model
+
+    return save_model(tr.model, tr.run_dir / "snapshots" / f"step{tr.global_step:06d}.safetensors", extra={
+        "train": {"global_step": tr.global_step, "epoch": tr.epoch, "train_seconds": tr.train_seconds}})

@@ -1,0 +1,113 @@
+"""Training settings: one frozen dataclass, a recipe per preset, and what decides a run's trajectory."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+from ..errors import InputError
+
+MODES = ("single", "multi", "cross")
+
+# The training recipe of each preset (issue 13, EXPERIMENTS.md). ``cpu`` is the best recipe measured for
+# 2 CPU cores: batch 4 at the preset's 320 x 240, Adam 3e-4 with warm-up and cosine decay over the run's
+# --minutes (or epochs), soft neighbour targets (geometric augmentation and dustbin negatives exist but did not
+# pay within 30 minutes: EXPERIMENTS.md); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4): batch 1, Adam 1e-4, constant,
+# 100 epochs, colour jitter only.
+RECIPES = {
+    "cpu": dict(epochs=1000, lr=3e-4, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0),
+    "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0),
+}
+
+# What a checkpoint written before a field existed was trained with (from_json fills these in, so that an old
+# run's trajectory and a resumed old run stay what they were).
+LEGACY = dict(schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
+              negatives=0.0, minutes=None)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "cpu"
+    mode: str = "single"
+    epochs: int = 1000
+    lr: float = 3e-4
+    batch_size: int = 4          # views per step; they share one scene encoding
+    image_width: int | None = None   # network input while training (None: the preset's)
+    image_height: int | None = None
+    fine: bool = True            # the paper trains multi/cross without the fine level
+    freeze_image_encoder: bool = False  # ablation: the ConvFormer backbone is not fine-tuned
+    scene_encoder: str | None = None    # ablation "linear"; None: the model config's (kpconv)
+    align: bool | None = None           # ablation False; None: the model config's (True)
+    fine_level: bool | None = None      # ablation False (coarse only, no fine heads); None: the model config's
+    max_fine: int = 256          # ground-truth pairs given to the fine level per view
+    colour_jitter: float = 0.2
+    augment: float = 0.0         # probability that a view is zoomed / cropped / rotated (0: never)
+    aug_zoom: float = 1.3        # largest zoom (the crop is 1/zoom of the image on each axis)
+    aug_rotate: float = 10.0     # largest in-plane rotation, degrees
+    coarse_target: str = "soft"  # exact: -log S at the point's cell (the paper) | soft: cross-entropy with a
+    #                              Gaussian target over the 3 x 3 cells around it (neighbours are not strangers)
+    soft_sigma: float = 4.0      # its standard deviation, network pixels (half a coarse cell)
+    negatives: float = 1.0       # weight of the dustbin terms (points not seen, cells showing none; dustbin models)
+    schedule: str = "cosine"     # constant | cosine (to final_lr x lr at the end of --minutes, or of the epochs)
+    warmup_steps: int = 20       # linear warm-up from lr / warmup_steps
+    final_lr: float = 0.05
+    minutes: float | None = None  # the run's budget: wall minutes over every invocation, preparation and
+    #                               validation included (the schedule's horizon when given)
+    val_views: int = 10          # validation views per scene (evenly spaced among the test views)
+    val_thresholds: tuple[float, ...] = (0.0, 0.1, 0.3)  # 0: every mutual nearest neighbour
+    rel_tol: float = 0.05        # occlusion test: |z - rendered depth| <= max(rel_tol * depth, abs_tol)
+    abs_tol_voxels: float = 1.0  # abs_tol in units of the encoder's last voxel size
+    checkpoint_every: int = 50
+    seed: int = 0
+    init_from: str | None = None  # sha256 of the model checkpoint the weights start from (None: random init)
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise InputError(f"--mode {self.mode!r}: expected one of {', '.join(MODES)}")
+        if self.batch_size < 1 or self.epochs < 1:
+            raise InputError("--batch-size and --epochs must be at least 1")
+        if self.scene_encoder not in (None, "kpconv", "linear"):
+            raise InputError(f"--scene-encoder {self.scene_encoder!r}: expected kpconv or linear")
+        if self.coarse_target not in ("exact", "soft"):
+            raise InputError(f"coarse_target {self.coarse_target!r}: expected exact or soft")
+        if self.schedule not in ("constant", "cosine"):
+            raise InputError(f"--schedule {self.schedule!r}: expected constant or cosine")
+        if not 0.0 <= self.augment <= 1.0 or self.aug_zoom < 1.0:
+            raise InputError("--augment must be in [0, 1] and the zoom at least 1")
+        if self.minutes is not None and self.minutes < 0:
+            raise InputError(f"--minutes {self.minutes} must not be negative")
+
+    @classmethod
+    def for_preset(cls, preset: str = "cpu", **overrides) -> "TrainConfig":
+        """The preset's recipe (RECIPES), with the given settings (None: the recipe's) on top."""
+        if preset not in RECIPES:
+            raise InputError(f"--preset {preset!r}: expected one of {', '.join(RECIPES)}")
+        given = {k: v for k, v in overrides.items() if v is not None}
+        return cls(preset=preset, **{**RECIPES[preset], **given})
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "TrainConfig":
+        """Keys a checkpoint lacks (one written before they existed) take what such runs used (LEGACY), else
+        their defaults."""
+        known = {f.name for f in fields(cls)}
+        d = {**{k: v for k, v in LEGACY.items()}, **{k: v for k, v in d.items() if k in known}}
+        d["val_thresholds"] = tuple(d.get("val_thresholds", (0.0, 0.05, 0.2)))
+        return cls(**d)
+
+    def with_(self, **changes) -> "TrainConfig":
+        return replace(self, **changes)
+
+
+def trajectory(cfg: TrainConfig) -> dict:
+    """The settings that decide which steps a run takes (a resumed run may extend epochs or minutes, or change
+    validation).
+
+    The model-side switches (scene_encoder, align, fine_level) are left to the comparison of the model configs,
+    which sees the value they resolve to: ``--scene-encoder kpconv`` given or not is the same run.
+    """
+    d = cfg.to_json()
+    for k in ("epochs", "minutes", "val_views", "val_thresholds", "checkpoint_every", "scene_encoder", "align",
+              "fine_level"):
+        d.pop(k)
+    return d
