@@ -9,7 +9,8 @@ For each test view (evenly spaced, at most --views), with the ground-truth pose 
 - coarse level: of the mutual nearest neighbours at theta = 0 and at the model's theta_c, the share in the exact
   cell and within one cell, their median confidence for correct (exact cell) and wrong (> 1 cell off) matches;
 - PnP on the network's matches at the model's theta_c with a few thresholds (network pixels x resize factor):
-  median cm / deg and recall at 5 cm / 5 deg.
+  median cm / deg and recall at 5 cm / 5 deg; with ``--topk K,...`` also PnP on each point's best cell, the K
+  most confident (instead of mutual nearest neighbours).
 """
 from __future__ import annotations
 
