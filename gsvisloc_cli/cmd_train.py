@@ -29,8 +29,8 @@ def train_cmd(
     schedule: Optional[str] = typer.Option(None, help="Learning rate: cosine (warm-up, then decay to 5 % over "
                                                       "--minutes or the epochs; cpu) or constant (paper)."),
     augment: Optional[float] = typer.Option(None, help="Probability of a geometric augmentation per view (zoom "
-                                                       "up to 1.3, in-plane rotation up to 10 deg; cpu 0.8, "
-                                                       "paper 0)."),
+                                                       "up to 1.3, in-plane rotation up to 10 deg; default "
+                                                       "0: not shown to pay within 30 minutes, EXPERIMENTS.md)."),
     image_size: Optional[str] = typer.Option(None, help="Training resolution WxH (default: the preset's)."),
     fine: bool = typer.Option(True, "--fine/--no-fine", help="Train the fine level (the paper skips it for multi/cross; "
                                                              "the untrained fine heads stay in the model)."),

@@ -124,8 +124,20 @@ def test_dual_softmax_and_mnn_hand_made():
     torch.testing.assert_close(conf_m[0, 0, 0], torch.tensor(4 / 5 * 4 / 6))  # row over 2 points, column over 3
 
 
+def _spike_window_module(origin: str, window: int) -> FineMatching:
+    """A fine module whose heatmap is the window's channel 0 (attention and 3D projection neutralised)."""
+    fm = FineMatching(8, 4, window=window, heads=1, origin=origin)
+    with torch.no_grad():
+        for p in fm.attn.parameters():
+            p.zero_()
+        fm.attn.norm2.weight.zero_()
+        fm.proj3d.weight.zero_()
+        fm.proj3d.bias.copy_(torch.tensor([1.0, 0, 0, 0]))
+    return fm
+
+
 def test_fine_expectation_and_variance_on_synthetic_heatmap():
-    fm = FineMatching(8, 4, window=5, heads=1)
+    fm = _spike_window_module("corner", 5)
     offs = window_coords(5)  # (25, 2): 1, 3, 5, 7, 9 px from the cell corner
     assert offs[0].tolist() == [1, 1] and offs[-1].tolist() == [9, 9] and offs[1].tolist() == [3, 1]
     # a heatmap with all mass on two window pixels, 50/50
@@ -138,27 +150,10 @@ def test_fine_expectation_and_variance_on_synthetic_heatmap():
     fine = torch.zeros(1, 4, 8, 8)
     fine[0, 0, 2 * 1 + 2, 4 * 0 + 3] = 50.0  # fine pixel (x=3, y=4) of coarse cell (0, 1)
     with torch.no_grad():
-        for p in fm.attn.parameters():
-            p.zero_()
-        fm.attn.norm2.weight.zero_()
-        fm.proj3d.weight.zero_()
-        fm.proj3d.bias.copy_(torch.tensor([1.0, 0, 0, 0]))
         mean, var = fm(fine, torch.zeros(1, 8), torch.tensor([0]), torch.tensor([2]), coarse_w=2)
     # cell index 2 with coarse width 2 -> (cx, cy) = (0, 1): corner (0, 8); fine pixel (3, 4) centre (7, 9)
     assert mean[0].tolist() == pytest.approx([7.0, 9.0], abs=1e-3)
     assert var.shape == (1, 2) and var.max().item() < 1e-2
-
-
-def _spike_window_module(origin: str, window: int) -> FineMatching:
-    """A fine module whose heatmap is the window's channel 0 (attention and 3D projection neutralised)."""
-    fm = FineMatching(8, 4, window=window, heads=1, origin=origin)
-    with torch.no_grad():
-        for p in fm.attn.parameters():
-            p.zero_()
-        fm.attn.norm2.weight.zero_()
-        fm.proj3d.weight.zero_()
-        fm.proj3d.bias.copy_(torch.tensor([1.0, 0, 0, 0]))
-    return fm
 
 
 def test_centred_window_reaches_the_neighbour_cells_and_the_corner_window_does_not():

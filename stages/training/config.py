@@ -7,11 +7,12 @@ from ..errors import InputError
 
 MODES = ("single", "multi", "cross")
 
-# The training recipe of each preset (issue 13, EXPERIMENTS.md). ``cpu`` is the best recipe measured for
+# The training recipe of each preset (issue 13, EXPERIMENTS.md). ``cpu`` is the recipe chosen from the runs there, for
 # 2 CPU cores: batch 4 at the preset's 320 x 240, Adam 3e-4 with warm-up and cosine decay over the run's
-# --minutes (or epochs), soft neighbour targets (geometric augmentation and dustbin negatives exist but did not
-# pay within 30 minutes: EXPERIMENTS.md); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4): batch 1, Adam 1e-4, constant,
-# 100 epochs, colour jitter only.
+# --minutes (or epochs), soft neighbour targets (geometric augmentation and dustbin negatives exist; neither was
+# shown to pay within 30 minutes, dustbins measurably slowed learning: EXPERIMENTS.md); a run is meant to be
+# bounded by --minutes. ``paper`` is the paper's GPU setting (section 4): batch 1, Adam 1e-4, constant, 100
+# epochs, colour jitter only.
 RECIPES = {
     "cpu": dict(epochs=1000, lr=3e-4, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0),
     "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0),
