@@ -4,12 +4,11 @@ from __future__ import annotations
 import numpy as np
 
 
-def validate(model, val_scenes, scene_input, cfg, net_wh: tuple[int, int], pnp_max_error: float | None = None
-             ) -> dict:
+def validate(model, val_scenes, scene_input, cfg, net_wh: tuple[int, int]) -> dict:
     """Median error and recall at 5 cm / 5 deg (and 10 cm / 5 deg) of ``cfg.val_views`` test views per scene,
     at each of ``cfg.val_thresholds`` (0: every mutual nearest neighbour). ``scene_input(s, si)`` gives a
-    scene's fixed validation subsample. PnP uses the query's full camera and the match stage's pixel threshold
-    (stages/pnp.py ``auto_max_error`` unless given)."""
+    scene's fixed validation subsample. PnP uses the query's full camera and the pnp stage's auto threshold
+    (stages/pnp.py ``auto_max_error``)."""
     import torch
 
     from ..evaluate import pose_errors
@@ -33,7 +32,7 @@ def validate(model, val_scenes, scene_input, cfg, net_wh: tuple[int, int], pnp_m
                 aimg, pts, fine, wc = model.align(x, Q, F, torch.as_tensor(sc.centre_3, device=device), sc.extent)
                 conf = model.coarse.confidence(aimg, pts)
                 sx, sy = view.camera.width / W, view.camera.height / H
-                max_err = pnp_max_error or auto_max_error(model.cfg, (sx, sy))
+                max_err = auto_max_error(model.cfg, (sx, sy))
                 for th in cfg.val_thresholds:
                     b, i, j = mutual_nearest(conf, th)
                     xy, _ = model.locate(fine, pts[b, j], b, i, wc, None if anchor is None else anchor[j])
