@@ -45,8 +45,9 @@ def run() -> None:
     from stages.nets.model import prepare_scene
     from stages.nets.weights import load_model
     from stages.pnp import PnPConfig, solve
-    from stages.training.config import TrainConfig
-    from stages.training.data import load_train_scene, load_view, view_depth
+    from stages.images import read_rgb
+    from stages.match import _to_tensor
+    from stages.training.data import load_train_scene, view_depth
 
     net, _ = load_model(a.model, "cpu")
     net.eval()
@@ -73,8 +74,7 @@ def run() -> None:
             v = views[vi]
             gt = gt_matches(q_np, v.cam_from_world, v.camera, (W, H), view_depth(cache, s, v), 0.05,
                             sc.pyramid.voxels[-1])
-            img, _ = load_view(TrainConfig(), v, (W, H), None)
-            x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None]
+            x = _to_tensor(read_rgb(v.image_path), W, H, "cpu")  # as match prepares a query
             aimg, pts, fine, wcc = net.align(x, Q, F, torch.as_tensor(sc.centre_3), sc.extent)
             conf = net.coarse.confidence(aimg, pts)
             r = {"view": v.name, "num_gt": int(len(gt.j_ids))}

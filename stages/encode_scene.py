@@ -82,7 +82,8 @@ def load_features(path: str | Path, scene_id: str | None = None) -> dict:
         if "model_id" not in meta:
             raise InputError("scene_features file has no model_id", path)
         anchor = f["anchor_features"][...] if "anchor_features" in f else None
-        return dict(points=f["points"][...], features=f["features"][...], anchor_features=anchor, pe_centre=f.attrs["pe_centre"][...],
+        return dict(points=f["points"][...], features=f["features"][...], anchor_features=anchor,
+                    pe_centre=f.attrs["pe_centre"][...],
                     pe_extent=float(f.attrs["pe_extent"]), scene_id=meta["scene_id"], model_id=meta["model_id"],
                     model=meta["config"]["model"], num_points=int(f.attrs["num_points"]))
 

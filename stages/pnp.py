@@ -109,19 +109,15 @@ def result_datasets(r: PoseResult) -> tuple[dict, dict]:
 def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: str | Path | None = None,
         overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> Path:
     """Solve every query of ``matches``; write poses.h5 and the hloc text file (default: beside, .txt)."""
-    import json
     from dataclasses import replace
 
-    from .artifacts import BatchWriter, file_input, open_h5, query_datasets, query_names
+    from .artifacts import BatchWriter, file_input, open_h5, query_datasets, query_names, read_meta
     from .geometry import parse_camera
 
     output = Path(output)
     with open_h5(matches, "matches") as f:
         scene_id, model_id = str(f.attrs["scene_id"]), f.attrs.get("model_id")
-        try:
-            model_cfg = json.loads(str(f.attrs.get("config", "{}"))).get("model", {})
-        except ValueError:
-            model_cfg = {}
+        model_cfg = read_meta(f).get("config", {}).get("model", {})
         names = query_names(f)
         inputs = {"matches": file_input(matches)}
         with BatchWriter(output, "poses", config=config.to_json(), inputs=inputs, scene_id=scene_id,

@@ -92,7 +92,7 @@ class TrainConfig:
         """Keys a checkpoint lacks (one written before they existed) take what such runs used (LEGACY), else
         their defaults."""
         known = {f.name for f in fields(cls)}
-        d = {**{k: v for k, v in LEGACY.items()}, **{k: v for k, v in d.items() if k in known}}
+        d = {**LEGACY, **{k: v for k, v in d.items() if k in known}}
         d["val_thresholds"] = tuple(d.get("val_thresholds", (0.0, 0.05, 0.2)))
         return cls(**d)
 

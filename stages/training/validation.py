@@ -12,9 +12,10 @@ def validate(model, val_scenes, scene_input, cfg, net_wh: tuple[int, int]) -> di
     import torch
 
     from ..evaluate import pose_errors
+    from ..images import read_rgb
+    from ..match import _to_tensor
     from ..nets.matching import mutual_nearest
     from ..pnp import PnPConfig, auto_max_error, solve
-    from .data import load_view
 
     model.eval()
     W, H = net_wh
@@ -27,8 +28,7 @@ def validate(model, val_scenes, scene_input, cfg, net_wh: tuple[int, int]) -> di
             idx = np.unique(np.linspace(0, len(s.data.test) - 1, min(cfg.val_views, len(s.data.test))).astype(int))
             for vi in idx:
                 view = s.data.test[vi]
-                img, _ = load_view(cfg, view, net_wh, None)
-                x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].to(device)
+                x = _to_tensor(read_rgb(view.image_path), W, H, device)  # as match prepares a query
                 aimg, pts, fine, wc = model.align(x, Q, F, torch.as_tensor(sc.centre_3, device=device), sc.extent)
                 conf = model.coarse.confidence(aimg, pts)
                 sx, sy = view.camera.width / W, view.camera.height / H
