@@ -1,4 +1,5 @@
-"""``gsvisloc dataset 7scenes|cambridge|scannetpp``: the paper's benchmarks as gsvisloc scene folders."""
+"""``gsvisloc dataset 7scenes|cambridge|scannetpp|inria|splatfacto``: the paper's benchmarks and 3DGS training
+outputs as gsvisloc scene folders."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -88,3 +89,41 @@ def scannetpp_cmd(
     from stages.datasets import read_scannetpp
 
     _write(read_scannetpp(scene_dir, undistort, image_folder), output, copy_images, overwrite, json_out, quiet)
+
+
+@dataset_app.command("inria")
+@guarded("dataset inria")
+def inria_cmd(
+    out_dir: Path = typer.Argument(..., metavar="OUT", help="An INRIA 3DGS training output (--model_path: "
+                                                            "point_cloud/iteration_N/, cameras.json, cfg_args)."),
+    output: Path = OutOpt,
+    source: Optional[Path] = typer.Option(None, "--source", help="The COLMAP folder it trained on (default: "
+                                                                 "cfg_args' source_path)."),
+    images: Optional[str] = typer.Option(None, "--images", help="Its image folder under the source (default: "
+                                                                "cfg_args' images, else 'images')."),
+    copy_images: bool = CopyOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
+    debug: bool = DebugOpt,
+):
+    """INRIA 3DGS training output: its latest PLY as scene.ply, its cameras (sparse/0's where the source has
+    one), every 8th view held out as INRIA's --eval does. `gsvisloc train --scenes OUT` reads OUT directly too."""
+    from stages.datasets.inria import read_inria
+
+    _write(read_inria(out_dir, source, images), output, copy_images, overwrite, json_out, quiet)
+
+
+@dataset_app.command("splatfacto")
+@guarded("dataset splatfacto")
+def splatfacto_cmd(
+    run_dir: Path = typer.Argument(..., metavar="RUN", help="The nerfstudio run folder (holds "
+                                                            "dataparser_transforms.json), or that file."),
+    ply: Path = typer.Option(..., "--ply", help="The PLY written by `ns-export gaussian-splat`."),
+    data: Path = typer.Option(..., "--data", help="The data folder it trained on (transforms.json, images)."),
+    output: Path = OutOpt,
+    copy_images: bool = CopyOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
+    debug: bool = DebugOpt,
+):
+    """nerfstudio splatfacto: the exported PLY as scene.ply and the cameras of transforms.json moved into its
+    frame (nerfstudio's dataparser frame, scaled: see dataset.json's units_per_source_unit)."""
+    from stages.datasets.splatfacto import read_splatfacto
+
+    _write(read_splatfacto(ply, data, run_dir), output, copy_images, overwrite, json_out, quiet)

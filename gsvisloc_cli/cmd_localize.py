@@ -71,8 +71,9 @@ def localize_cmd(
     if gt is not None:
         from stages import evaluate
 
-        m = evaluate.run(evaluate.EvalConfig(), final, gt, output / "metrics.json", plot=output / "cdf.png")
-        m0 = evaluate.run(evaluate.EvalConfig(), paths["poses"], gt, output / "metrics_pnp.json")
+        names = sorted(res)  # this run's queries (this shard's with --shard), failures included
+        m = evaluate.run(evaluate.EvalConfig(), final, gt, output / "metrics.json", names, plot=output / "cdf.png")
+        m0 = evaluate.run(evaluate.EvalConfig(), paths["poses"], gt, output / "metrics_pnp.json", names)
         summary["metrics"] = {"pnp": evaluate._json_safe({k: v for k, v in m0.items() if k != "per_query"}),
                               "final": evaluate._json_safe({k: v for k, v in m.items() if k != "per_query"})}
         for n, q in summary["queries"].items():

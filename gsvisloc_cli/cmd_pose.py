@@ -47,7 +47,9 @@ def evaluate_cmd(
     gt: Path = typer.Option(..., "--gt", help="Ground truth: COLMAP model folder, hloc poses.txt or transforms.json."),
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="metrics.json to write."),
     queries: Optional[Path] = typer.Option(None, "--queries", help="Evaluate these names (hloc list); missing "
-                                                                   "ones count as failures. Default: every estimate."),
+                                           "ones count as failures. Default: every query of an hloc ground truth "
+                                           "(as hloc scores); with a COLMAP or transforms.json ground truth, which "
+                                           "holds training views too, the estimates' queries (and it says so)."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write the error CDF as a PNG."),
     units_per_metre: float = typer.Option(1.0, help="Scene units in one metre (errors are reported in cm)."),
     scene_name: str = typer.Option("scene", help="Name of the scene in the table."),
@@ -71,6 +73,10 @@ def evaluate_cmd(
             t.add_row(f"< {tc} cm, {rd}°" if tc < 100 else f"< {tc / 100:g} m, {rd}°",
                       f"{100 * m['recall'][f'{tc}cm_{rd}deg']:.1f}%")
         err.print(t)
+        err.print(f"scored: {m['query_set']}; {m['num_missing']} of them not in the estimates (failures)",
+                  soft_wrap=True)
+        for n in m["notes"]:
+            err.print(f"note: {n}", soft_wrap=True)
     if json_out:
         print_json(evaluate._json_safe(m))
 

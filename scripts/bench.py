@@ -65,7 +65,7 @@ def bench_prep_gs(args) -> str:
     import numpy as np
 
     from stages import prep_gs
-    from stages.artifacts import sha256_file
+    from stages.artifacts import scene_digest, sha256_file
     from stages.gaussians import write_ply
     from stages.gaussians.random import random_gaussians
 
@@ -76,12 +76,20 @@ def bench_prep_gs(args) -> str:
         np.fromfile(ply, dtype=np.uint8)  # into the page cache
         t_read = best_of(lambda: np.fromfile(ply, dtype=np.uint8), args.repeat)
         cfg = prep_gs.PrepConfig()
-        os.environ["GSVISLOC_CACHE_DIR"] = str(Path(d) / "cache")  # a fresh sha256 cache: the first run hashes
         outs = iter(Path(d) / f"scene{i}.h5" for i in range(1000))  # a new output each time, as for a new scene
-        t_first = best_of(lambda: prep_gs.run(cfg, ply, next(outs)), 1)
+        caches = iter(Path(d) / f"cache{i}" for i in range(1000))
+
+        def first_run():  # a fresh digest cache each time: every one of these runs hashes the file
+            os.environ["GSVISLOC_CACHE_DIR"] = str(next(caches))
+            prep_gs.run(cfg, ply, next(outs))
+
+        t_first = best_of(first_run, args.repeat)
+        os.environ["GSVISLOC_CACHE_DIR"] = str(Path(d) / "cache")
+        prep_gs.run(cfg, ply, next(outs))  # fills this cache
         t_stage = best_of(lambda: prep_gs.run(cfg, ply, next(outs)), args.repeat)
         os.environ["GSVISLOC_CACHE_DIR"] = "off"
-        t_hash = best_of(lambda: sha256_file(ply), args.repeat)
+        t_hash = best_of(lambda: scene_digest(ply), args.repeat)
+        t_sha = best_of(lambda: sha256_file(ply), args.repeat)
         torch_loaded = "torch" in sys.modules
         gsv = str(Path(sys.executable).with_name("gsvisloc"))
         cli = [gsv if os.path.exists(gsv) else "gsvisloc", "prep-gs", str(ply), "-o", str(out), "--overwrite", "-q"]
@@ -96,10 +104,11 @@ def bench_prep_gs(args) -> str:
         "| measure | value | target | holds |",
         "|---|---|---|---|",
         f"| `numpy.fromfile` of the PLY (baseline) | {t_read:.3f} s | | |",
-        f"| sha256 of the PLY alone (the scene_id) | {t_hash:.3f} s | | |",
+        f"| BLAKE3 of the PLY alone (the scene_id; all cores, memory-mapped) | {t_hash:.3f} s | | |",
+        f"| sha256 of the PLY alone (the scene_id before BLAKE3) | {t_sha:.3f} s | | |",
         f"| `stages.prep_gs.run`, first run on the file (hashes it) | {t_first:.3f} s | "
         f"<= 2x baseline ({t_first / t_read:.2f}x) | {'yes' if t_first / t_read <= 2 else 'NO'} |",
-        f"| `stages.prep_gs.run`, again on the same PLY (sha256 from the cache) | {t_stage:.3f} s | "
+        f"| `stages.prep_gs.run`, again on the same PLY (digest from the cache) | {t_stage:.3f} s | "
         f"<= 2x baseline ({ratio:.2f}x) | {'yes' if ratio <= 2 else 'NO'} |",
         f"| `gsvisloc prep-gs` as a process (incl. interpreter start-up) | {t_cli:.3f} s | | |",
         f"| peak RSS of the process | {rss:.0f} MB | <= file + 300 MB = {size_mb + 300:.0f} MB | "

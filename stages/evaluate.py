@@ -95,17 +95,34 @@ def evaluate(estimates: dict, gt: dict, names: list[str], cfg: EvalConfig) -> di
 
 
 def run(config: EvalConfig, estimates: str | Path, gt: str | Path, output: str | Path | None = None,
-        queries: str | Path | None = None, plot: str | Path | None = None, scene_name: str = "scene") -> dict:
-    """Evaluate; write metrics.json (and a CDF plot) when asked. The queries are those of ``queries`` (an hloc
-    list or poses file) when given, else every query in the estimates file."""
+        queries: str | Path | list[str] | None = None, plot: str | Path | None = None, scene_name: str = "scene"
+        ) -> dict:
+    """Evaluate; write metrics.json (and a CDF plot) when asked.
+
+    The queries scored are ``queries`` (an hloc list or poses file, or a list of names) when given. Without it
+    they are every query of an hloc ground-truth file, as hloc scores: a query without an estimate, or listed
+    only as a ``# name: ...`` failure comment, is a failure. A COLMAP model or transforms.json ground truth
+    holds the training views too, so there the queries are those of the estimates, and ``metrics['query_set']``
+    (printed by the CLI) says so."""
     est = load_estimates(estimates)
     truth = load_gt(gt)
+    notes = []
     if queries is not None:
-        names = sorted(_names_of(Path(queries)))
+        names = sorted(queries) if isinstance(queries, (list, tuple, set)) else sorted(_names_of(Path(queries)))
+        query_set = f"the {len(names)} queries given"
+    elif _is_hloc_text(Path(gt)):
+        names = sorted(truth)
+        query_set = f"every query of the ground truth ({len(names)})"
+        extra = sorted(set(est) - set(truth))
+        if extra:
+            notes.append(f"{len(extra)} estimates have no ground truth and are not scored, e.g. {extra[0]!r}")
     else:
         names = sorted(est)
+        query_set = (f"the {len(names)} queries of the estimates (a COLMAP or transforms.json ground truth holds "
+                     f"training views too; pass --queries to count missing queries as failures)")
     metrics = evaluate(est, truth, names, config)
-    metrics.update(scene=scene_name, estimates=str(estimates), ground_truth=str(gt), config=config.to_json())
+    metrics.update(scene=scene_name, estimates=str(estimates), ground_truth=str(gt), config=config.to_json(),
+                   query_set=query_set, num_missing=sum(1 for n in names if n not in est), notes=notes)
     if output is not None:
         from .artifacts import atomic_path
 
@@ -116,6 +133,10 @@ def run(config: EvalConfig, estimates: str | Path, gt: str | Path, output: str |
 
         error_cdf_plot(metrics, plot)
     return metrics
+
+
+def _is_hloc_text(path: Path) -> bool:
+    return path.is_file() and path.suffix != ".json"
 
 
 def _names_of(path: Path) -> list[str]:

@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from .artifacts import file_input, is_up_to_date, open_h5, read_meta, sha256_file, write_h5
+from .artifacts import file_input, is_up_to_date, open_h5, read_meta, scene_digest, write_h5
 from .errors import InputError
 from .gaussians import Gaussians, VertexTable, read_splat, resolve_scene_path
 from .gaussians.model import MAX_LOG_SCALE, MIN_QUAT_NORM, degenerate_raw, sigmoid
@@ -140,8 +140,8 @@ def run(config: PrepConfig, scene: str | Path, output: str | Path, overwrite: bo
     """Write ``output`` (scene.h5) from ``scene`` (.ply, .splat or INRIA output folder); returns its path."""
     output = Path(output)
     src = resolve_scene_path(scene)
-    with ThreadPoolExecutor(1) as pool:  # hashing runs beside parsing (hashlib releases the GIL)
-        digest = pool.submit(sha256_file, src)
+    with ThreadPoolExecutor(1) as pool:  # hashing runs beside parsing (BLAKE3 releases the GIL)
+        digest = pool.submit(scene_digest, src)
         if not overwrite and output.exists():
             inputs = {"scene_ply": file_input(src, digest.result())}
             if is_up_to_date(output, "scene", config.to_json(), inputs):

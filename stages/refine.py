@@ -110,7 +110,7 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
     """Refine every query of ``poses`` (poses.h5, or hloc text with ``queries``) against the full 3DGS."""
     import h5py
 
-    from .artifacts import BatchWriter, file_input, open_h5, sha256_file
+    from .artifacts import BatchWriter, file_input, id_algorithm, open_h5, read_meta, scene_digest
     from .gaussians import load_gaussians, resolve_scene_path
     from .geometry import camera_to_text, parse_camera, read_poses, read_queries
     from .images import check_size, read_rgb
@@ -119,8 +119,13 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
 
     poses, images, output = Path(poses), Path(images), Path(output)
     src = resolve_scene_path(scene)
-    scene_id = sha256_file(src)
-    if poses.is_file() and h5py.is_hdf5(poses):
+    is_h5 = poses.is_file() and h5py.is_hdf5(poses)
+    algorithm = "blake3"
+    if is_h5:  # the scene is hashed by the algorithm of the poses' own scene_id (sha256 before BLAKE3)
+        with open_h5(poses, "poses") as f:
+            algorithm = id_algorithm(read_meta(f)["scene_id"])
+    scene_id = scene_digest(src, algorithm)
+    if is_h5:
         with open_h5(poses, "poses", scene_id=scene_id):  # poses of another scene are refused, --queries or not
             pass
         init = read_results(poses)

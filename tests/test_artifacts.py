@@ -113,3 +113,19 @@ def test_hash_cache_reused_and_invalidated(tmp_path, monkeypatch):
     assert sha256_file(f) == hashlib.sha256(b"b" * 1000).hexdigest()
     monkeypatch.setenv("GSVISLOC_CACHE_DIR", "off")
     assert hashcache.cache_file() is None and sha256_file(f) == hashlib.sha256(b"b" * 1000).hexdigest()
+
+
+def test_blake3_scene_digest_known_vector_and_cache_per_algorithm(tmp_path, monkeypatch):
+    # BLAKE3's published digest of the empty input
+    empty = tmp_path / "empty.ply"
+    empty.write_bytes(b"")
+    assert hashcache.scene_digest(empty) == "blake3:af1349b9f5f9a1a6a0404dea36dcc9499bcb25c9adc112b7cc9a93cae41f3262"
+    assert hashcache.id_algorithm("blake3:00") == "blake3" and hashcache.id_algorithm("ab" * 32) == "sha256"
+    monkeypatch.setattr(hashcache, "MIN_BYTES", 0)
+    f = tmp_path / "big.bin"
+    f.write_bytes(bytes(range(256)) * 4000)
+    b3, sha = hashcache.scene_digest(f), hashcache.scene_digest(f, "sha256")
+    # each algorithm has its own cache file: a sha256 entry is never returned as a BLAKE3 id
+    assert json.loads(hashcache.cache_file("blake3").read_text()) != json.loads(hashcache.cache_file("sha256").read_text())
+    assert b3 == "blake3:" + json.loads(hashcache.cache_file("blake3").read_text()).popitem()[1]
+    assert sha == json.loads(hashcache.cache_file("sha256").read_text()).popitem()[1] != b3[7:]

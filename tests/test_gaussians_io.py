@@ -101,6 +101,9 @@ def test_inria_folder_latest_iteration(tmp_path):
     assert len(load_gaussians(tmp_path / "out")) == 20
     with pytest.raises(InputError, match="no point_cloud.ply"):
         resolve_scene_path(tmp_path / "out" / "point_cloud")
+    (tmp_path / "out" / "point_cloud" / "iteration_40000").mkdir()  # a save that never finished
+    with pytest.raises(InputError, match="iteration_40000 holds no point_cloud.ply"):
+        resolve_scene_path(tmp_path / "out")
 
 
 @pytest.mark.realdata

@@ -450,3 +450,32 @@ def test_batch_writer_keeps_pending_queries_on_ctrl_c(tmp_path):
     with open_h5(tmp_path / "m.h5", "matches") as f:
         assert query_names(f) == ["q0.png", "q1.png", "q2.png"]
     assert not (tmp_path / ".m.h5.lock").exists()
+
+
+def test_scene_ids_before_blake3_still_read_and_compare_by_their_own_algorithm(tmp_path):
+    """An artifact whose scene_id is a bare sha256 (gsvisloc before BLAKE3) is checked against the scene by
+    sha256 and its chain keeps that id; a BLAKE3 id is checked by BLAKE3; ids of different algorithms that
+    meet are refused with a message that says so, not as 'different scenes'."""
+    import hashlib
+
+    import blake3
+
+    from stages.artifacts import open_h5, scene_digest
+
+    scene = write_ply(tmp_path / "scene.ply", _opaque(50))
+    data = scene.read_bytes()
+    old_id, new_id = hashlib.sha256(data).hexdigest(), "blake3:" + blake3.blake3(data).hexdigest()
+    assert scene_digest(scene) == new_id and scene_digest(scene, "sha256") == old_id
+    (tmp_path / "q.txt").write_text("q.png PINHOLE 64 48 50 50 32 24\n")
+    for sid in (old_id, new_id):
+        poses = tmp_path / f"poses_{sid[:6]}.h5"
+        r = runner.invoke(app, ["pnp", str(_matches(tmp_path / f"m_{sid[:6]}.h5", scene_id=sid)), "-o", str(poses)])
+        assert r.exit_code == 0, r.output
+        out = tmp_path / f"r_{sid[:6]}.h5"
+        r = runner.invoke(app, ["refine", str(poses), "--scene", str(scene), "--images", str(tmp_path), "-o", str(out)])
+        assert r.exit_code == 0, r.output
+        with h5py.File(out) as f:
+            assert f.attrs["scene_id"] == sid
+            assert f.attrs["scene_id_algorithm"] == ("sha256" if sid == old_id else "blake3")
+    with pytest.raises(InputError, match="sha256 digest and the scene in use has a blake3 one"):
+        open_h5(tmp_path / f"poses_{old_id[:6]}.h5", "poses", scene_id=new_id)

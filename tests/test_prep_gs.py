@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -10,7 +11,6 @@ from typer.testing import CliRunner
 from conftest import GUITAR, SH3_FIXTURE, need
 from gsvisloc_cli.app import app
 from stages import prep_gs
-from stages.artifacts import sha256_file
 from stages.errors import InputError
 from stages.gaussians import write_ply
 from stages.gaussians.random import random_gaussians
@@ -20,6 +20,13 @@ runner = CliRunner()
 
 def sig64(x):
     return 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
+
+
+def _blake3_id(path):
+    """The scene_id prep-gs must write: BLAKE3 of the file's bytes, here by the package's one-thread hasher."""
+    import blake3
+
+    return "blake3:" + blake3.blake3(Path(path).read_bytes()).hexdigest()
 
 
 @pytest.fixture
@@ -33,7 +40,7 @@ def test_filter_counts_and_content(tmp_path, ply):
     out = prep_gs.run(prep_gs.PrepConfig(min_opacity=0.6, max_gaussians=0), path, tmp_path / "s.h5")
     want = np.flatnonzero(g.opacities_N >= 0.6)
     with h5py.File(out) as f:
-        assert f.attrs["format"] == "scene" and f.attrs["scene_id"] == sha256_file(path)
+        assert f.attrs["format"] == "scene" and f.attrs["scene_id"] == _blake3_id(path)
         idx = f["gaussians/source_index"][...]
         assert np.array_equal(idx, want)
         np.testing.assert_allclose(f["gaussians/means"][...], g.means_N3[want])
@@ -44,7 +51,7 @@ def test_filter_counts_and_content(tmp_path, ply):
         assert f["gaussians"].attrs["sh_degree"] == 3
         assert f["gaussians"].attrs["opacity_hist"].sum() == 5000
         inputs = json.loads(f.attrs["inputs"])
-        assert inputs["scene_ply"]["sha256"] == sha256_file(path)
+        assert "blake3:" + inputs["scene_ply"]["blake3"] == _blake3_id(path)
         assert json.loads(f.attrs["config"]) == {"min_opacity": 0.6, "max_gaussians": 0, "seed": 0}
 
 
@@ -132,7 +139,7 @@ def test_real_guitar_done_when(tmp_path):
                             "--max-gaussians", "1000"])
     assert json.loads(r.stdout)["counts"]["num_kept"] == 1000
     g, meta = prep_gs.load_scene(tmp_path / "g2.h5")
-    assert len(g) == 1000 and meta["scene_id"] == sha256_file(src)
+    assert len(g) == 1000 and meta["scene_id"] == _blake3_id(src)
 
 
 @pytest.mark.realdata

@@ -1,4 +1,9 @@
-"""The shipped model: ``default.safetensors`` + ``default.json`` in this folder (README "The shipped model")."""
+"""The shipped models in this folder (README "The shipped model"), each NAME.safetensors + NAME.json:
+
+- ``default``: the cross-scene model, the default ``--model`` of every command;
+- ``demo_room``: the demo room's single-scene model (trained on its mapping views by the default recipe,
+  ``scripts/demo_model.sh``), used by ``gsvisloc demo``.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,19 +11,23 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def default_model() -> Path | None:
-    p = HERE / "default.safetensors"
+def shipped_model(name: str = "default") -> Path | None:
+    p = HERE / f"{name}.safetensors"
     return p if p.is_file() and p.with_suffix(".json").is_file() else None
 
 
-def resolve_model(model: Path | None) -> Path:
-    """``--model`` as given, or the shipped model when it is left out."""
+def default_model() -> Path | None:
+    return shipped_model("default")
+
+
+def resolve_model(model: Path | None, name: str = "default") -> Path:
+    """``--model`` as given, or the shipped model ``name`` when it is left out."""
     if model is not None:
         return model
-    p = default_model()
+    p = shipped_model(name)
     if p is None:
         from stages.errors import InputError
 
         raise InputError("no --model given and the shipped model is missing (an incomplete install?): pass --model "
-                         "CKPT", HERE / "default.safetensors")
+                         "CKPT", HERE / f"{name}.safetensors")
     return p

@@ -5,8 +5,9 @@ Root attributes on every file:
   schema_version  int, :data:`SCHEMA_VERSION`
   gsvisloc_version
   config          the resolved stage config, JSON
-  inputs          JSON {role: {"path": ..., "sha256": ...} or {"scene_id"/"model_id": ...}}
-  scene_id        sha256 of the source PLY bytes
+  inputs          JSON {role: {"path": ..., "sha256" or "blake3": ...} or {"scene_id"/"model_id": ...}}
+  scene_id        digest of the source PLY bytes: ``blake3:<hex>`` (bare hex: sha256, from older versions)
+  scene_id_algorithm  blake3 | sha256 (what scene_id is; absent in files from before BLAKE3)
   model_id        sha256 of the weights, where a network ran
 
 Per-query groups are nested on '/' as hloc does (``seq-01/frame-000000.color.png`` is a group ``frame-...``
@@ -20,7 +21,7 @@ from typing import Callable
 
 from ..errors import InputError
 from .atomic import atomic_path
-from .hashcache import sha256_file
+from .hashcache import id_algorithm, scene_digest, sha256_file
 
 SCHEMA_VERSION = 1
 REQUIRED = {
@@ -41,9 +42,13 @@ class ArtifactError(InputError):
     """An artifact that is missing, not HDF5, of another format or version, or incomplete."""
 
 
-def file_input(path: str | Path, sha256: str | None = None) -> dict:
+def file_input(path: str | Path, digest: str | None = None) -> dict:
+    """An input file's provenance: its path and digest (sha256 unless ``digest`` is a ``blake3:`` scene_id)."""
     path = Path(path)
-    return {"path": str(path.resolve()), "sha256": sha256 or sha256_file(path)}
+    if digest is not None and id_algorithm(digest) != "sha256":
+        algo, hexd = digest.split(":", 1)
+        return {"path": str(path.resolve()), algo: hexd}
+    return {"path": str(path.resolve()), "sha256": digest or sha256_file(path)}
 
 
 def _version() -> str:
@@ -68,6 +73,7 @@ def write_h5(path: str | Path, fmt: str, *, config: dict, inputs: dict, scene_id
             f.attrs["config"] = json.dumps(config, sort_keys=True)
             f.attrs["inputs"] = json.dumps(inputs, sort_keys=True)
             f.attrs["scene_id"] = scene_id
+            f.attrs["scene_id_algorithm"] = id_algorithm(scene_id)
             if model_id is not None:
                 f.attrs["model_id"] = model_id
             fill(f)
@@ -102,8 +108,12 @@ def open_h5(path: str | Path, fmt: str, *, scene_id: str | None = None) -> "h5py
         if missing:
             raise ArtifactError(f"incomplete {fmt} file: missing datasets {', '.join(missing)}", path)
         if scene_id is not None and _attr(f, "scene_id") != scene_id:
-            raise ArtifactError(f"scene_id {_attr(f, 'scene_id')[:12]}… does not match the scene in use "
-                                f"({scene_id[:12]}…): files from different scenes", path)
+            theirs, ours = id_algorithm(_attr(f, "scene_id")), id_algorithm(scene_id)
+            if theirs != ours:
+                raise ArtifactError(f"its scene_id is a {theirs} digest and the scene in use has a {ours} one "
+                                    f"(made by another gsvisloc version): rerun the stage that wrote it", path)
+            raise ArtifactError(f"scene_id {_attr(f, 'scene_id')[:19]}… does not match the scene in use "
+                                f"({scene_id[:19]}…): files from different scenes", path)
     except BaseException:
         f.close()
         raise

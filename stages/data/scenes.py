@@ -6,7 +6,9 @@ A scene spec is a folder holding one of these layouts:
 - a COLMAP model ``sparse/0`` (binary or text) with ``images/`` and a 3DGS (``scene.ply``,
   ``point_cloud.ply`` or an INRIA ``point_cloud/iteration_*`` folder); ``sparse_test/0`` holds test views
   when present, else every 8th image (sorted by name) is a test view, as 3DGS papers split;
-- a nerfstudio / instant-ngp ``transforms.json`` with the same 3DGS files, split likewise.
+- a nerfstudio / instant-ngp ``transforms.json`` with the same 3DGS files, split likewise;
+- an INRIA training output folder (``cameras.json``, ``cfg_args``, ``point_cloud/iteration_*``), read by
+  :func:`stages.datasets.inria.read_inria` (its images are those of cfg_args' ``source_path``).
 """
 from __future__ import annotations
 
@@ -82,6 +84,11 @@ def load_scene_data(spec: str | Path) -> SceneData:
             for v in sd.test:
                 v.camera = cams.get(v.name, v.camera)
         return sd
+    from ..datasets.inria import is_inria_output, read_inria
+
+    if is_inria_output(root):
+        a = read_inria(root)
+        return SceneData(a.scene, root, a.scene_ply, a.train, a.test)
     ply = next((p for p in (root / "scene.ply", root / "point_cloud.ply") if p.is_file()), None)
     if ply is None:
         ply = resolve_scene_path(root)  # INRIA output folder

@@ -27,6 +27,8 @@ class Adapted:
     notes: list[str] = field(default_factory=list)
     # name -> function writing a transformed image (undistortion); images without one are linked
     image_writers: dict[str, Callable[[Path], None]] = field(default_factory=dict)
+    scene_ply: Path | None = None  # a trained 3DGS that goes with the views (linked as scene.ply)
+    extra: dict = field(default_factory=dict)  # more keys for dataset.json (e.g. the frame the poses are in)
 
 
 def _check_names(views: list[View], where: str) -> None:
@@ -105,10 +107,17 @@ def write_layout(a: Adapted, out: str | Path, copy_images: bool = False, overwri
     write_poses(out / "gt_train.txt", poses(a.train))
     write_poses(out / "gt_test.txt", poses(a.test))
     write_queries(out / "queries_with_intrinsics.txt", {v.name: v.camera for v in a.test})
+    nxt = "train a 3DGS on this folder (images/ + sparse/0) and save it as scene.ply here"
+    if a.scene_ply is not None:
+        dst = out / "scene.ply"
+        if dst.exists() or dst.is_symlink():
+            dst.unlink()
+        os.symlink(os.path.abspath(a.scene_ply), dst)
+        nxt = f"gsvisloc train --scenes {out} -o RUN, then gsvisloc localize --scene {dst} --model RUN/last.safetensors"
     summary = {"format": "gsvisloc_dataset", "schema_version": 1, "dataset": a.dataset, "scene": a.scene,
                "train_views": len(a.train), "test_views": len(a.test),
                "init_points": 0 if a.points_N3 is None else int(len(a.points_N3)), "notes": a.notes,
-               "next": "train a 3DGS on this folder (images/ + sparse/0) and save it as scene.ply here"}
+               **a.extra, "next": nxt}
     (out / "dataset.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -25,11 +25,15 @@ def resolve_scene_path(path: str | Path) -> Path:
     iters = []
     for d in (path / "point_cloud").glob("iteration_*"):
         m = re.fullmatch(r"iteration_(\d+)", d.name)
-        if m and (d / "point_cloud.ply").is_file():
-            iters.append((int(m.group(1)), d / "point_cloud.ply"))
+        if m and d.is_dir():
+            iters.append((int(m.group(1)), d))  # compared as numbers: iteration_30000 after iteration_7000
     if not iters:
         raise InputError("folder holds no point_cloud.ply nor point_cloud/iteration_*/point_cloud.ply", path)
-    return max(iters)[1]
+    last = max(iters)[1]
+    if not (last / "point_cloud.ply").is_file():  # an interrupted save: do not fall back to an older model silently
+        raise InputError(f"the latest iteration folder {last.name} holds no point_cloud.ply (an interrupted "
+                         f"save?); remove it or name the .ply you want", last)
+    return last / "point_cloud.ply"
 
 
 def load_gaussians(path: str | Path) -> Gaussians:
