@@ -15,32 +15,50 @@ from .weights import resolve_model
 def demo_cmd(
     work: Optional[Path] = typer.Option(None, "--work", help="Folder for the scene and outputs "
                                                              "(default: ~/.cache/gsvisloc/demo)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (default: the shipped one)."),
+    unseen: bool = typer.Option(False, "--unseen", help="Use the shipped cross-scene model, which never saw this "
+                                                        "room, instead of the room's own single-scene model."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (default: the demo room's "
+                                                                     "model; with --unseen the cross-scene one)."),
     oracle_matches: bool = typer.Option(False, "--oracle-matches", help="Matches from the ground truth instead of "
                                                                         "the network (checks pnp/refine/evaluate)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations."),
     json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
-    """Make (or reuse) a small synthetic room, localize its 10 test views and print the metrics."""
+    """Make (or reuse) the demo room and localize its 19 held-out views: by default with the model
+    trained on that room's mapping views (the paper's single-scene protocol), with --unseen by the shipped
+    cross-scene model that never saw it, with --oracle-matches from ground-truth matches; prints the figures
+    before (PnP) and after refinement."""
+    from rich import box
     from rich.table import Table
 
     from stages import demo
 
     from .console import err, print_json
 
+    if oracle_matches:
+        title = "ORACLE MATCHES, not the network"
+    elif model is not None:
+        title = f"model {model}"
+    elif unseen:
+        title = "the shipped cross-scene model, which never saw this room"
+    else:
+        title = "the room's single-scene model, trained on its mapping views (not these)"
     if not oracle_matches:
-        model = resolve_model(model)
+        model = resolve_model(model, "default" if unseen else "demo_room")
     res = demo.run(work, model, oracle_matches, refine_iterations, log=(lambda s: None) if quiet else
                    (lambda s: err.print(s, soft_wrap=True)))
+    res["what"] = title
     if not quiet:
-        t = Table(title="demo room, 10 test views" + (" — ORACLE MATCHES, not the network" if oracle_matches else ""),
-                  title_justify="left")
-        for c in ("stage", "localized", "median", "< 1 cm, 1°", "< 5 cm, 5°", "< 10 cm, 5°"):
-            t.add_column(c)
-        for label, m in (("pnp", res["pnp"]), ("pnp + refine", res["final"])):
+        t = Table(box=box.SIMPLE_HEAD, title=f"demo room, {res['scene']['queries']} held-out views: {title}", title_justify="left",
+                  caption="before refine: PnP on the matches; after: GS-CPR, "
+                          f"{refine_iterations} iterations; recall within each threshold",
+                  caption_justify="left")
+        for c in ("", "localized", "median", "<1cm,1°", "<5cm,5°", "<10cm,5°"):
+            t.add_column(c, no_wrap=True)
+        for label, m in (("before refine", res["pnp"]), ("after refine", res["final"])):
             r = m["recall"]
             t.add_row(label, f"{m['num_localized']}/{m['num_queries']}",
-                      f"{m['median_t_cm']:.3g} cm / {m['median_r_deg']:.3g}°", f"{100 * r['1cm_1deg']:.0f}%",
+                      f"{_num(m['median_t_cm'])} cm, {_num(m['median_r_deg'])}°", f"{100 * r['1cm_1deg']:.0f}%",
                       f"{100 * r['5cm_5deg']:.0f}%", f"{100 * r['10cm_5deg']:.0f}%")
         err.print(t)
         err.print(f"metrics: {res['metrics']}, error CDF: {res['plot']}", soft_wrap=True)
@@ -49,3 +67,8 @@ def demo_cmd(
 
         print_json(_json_safe({k: ({kk: vv for kk, vv in v.items() if kk != "per_query"} if isinstance(v, dict)
                                    and "per_query" in v else v) for k, v in res.items()}))
+
+
+def _num(v: float) -> str:
+    """Two significant digits without an exponent (340, 27, 2.7, 0.0025)."""
+    return f"{v:.0f}" if v >= 10 or v != v or v == float("inf") else f"{v:.2g}"

@@ -1,14 +1,25 @@
-"""``demo``: a small synthetic room, its test views localized, the metrics printed.
+"""``demo``: the demo room's held-out views localized, the metrics printed before and after refinement.
 
-The scene is made once and reused from the cache folder. With a trained model the real pipeline runs
-(match -> pnp -> refine); without one (``oracle=True``) the matches come from the ground truth, which checks
-pnp, refine and evaluate but not the network, and the output says so.
+The demo room is ``gsvisloc synth --kind room --seed 0 --gaussians 100000 --views 150``: its 150 mapping views
+(``train/000.png`` ... ``train/149.png``) are what ``scripts/demo_model.sh`` trains the demo room's model on,
+holding out every 8th by sorted name (19 views), as 3DGS papers and ``gsvisloc train`` split a scene. Those 19
+held-out views are the demo's queries: the model never trained on them (its training only logged a validation
+figure on them; the shipped checkpoint is the last, not one selected on them). The scene is made once into the
+cache folder, rendering only those 19 views (synth draws the Gaussians and each path from separate streams, so
+this is the same ``scene.ply`` and the same images as the full synth scene).
+
+The network's real pipeline runs (match -> pnp -> refine) with the model given: the CLI passes the demo room's
+single-scene model, or with ``--unseen`` the cross-scene model that never saw this room. With ``oracle=True`` the
+matches come from the ground truth, which checks pnp, refine and evaluate but not the network, and the output
+says so.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
-DEMO_SCENE = dict(kind="room", seed=0, num_gaussians=100_000, num_train=4, num_test=10)
+DEMO_SCENE = dict(kind="room", seed=0, num_gaussians=100_000, num_train=150, num_test=1)
+SCENE_VERSION = 2  # 1: the first demo (4 train + 10 test-path views of the same room)
 
 
 def cache_dir() -> Path:
@@ -19,22 +30,69 @@ def cache_dir() -> Path:
     return base / "demo"
 
 
+def held_out(num_views: int) -> list[int]:
+    """Indices of the mapping views held out of training: every 8th by sorted name, from the first."""
+    return list(range(0, num_views, 8))
+
+
+def make_scene(scene_dir: Path) -> Path:
+    """Write ``scene.ply``, the held-out views' images, ``queries_with_intrinsics.txt``, ``gt_test.txt`` and
+    ``demo.json`` (last: a folder without it is remade)."""
+    import shutil
+
+    from . import synth
+    from .artifacts.atomic import atomic_path
+    from .gaussians import write_ply
+    from .geometry import rigid_from_matrix, write_poses, write_queries
+    from .raster import render
+    from .raster.views import write_image
+
+    if scene_dir.exists():
+        shutil.rmtree(scene_dir)
+    scene_dir.mkdir(parents=True)
+    cfg = synth.preset("default", **DEMO_SCENE)
+    scene, (train, _), _ = synth.build(cfg)
+    g = scene.gaussians
+    write_ply(scene_dir / "scene.ply", g)
+    cam = cfg.camera()
+    names = [f"train/{i:03d}.png" for i in range(cfg.num_train)]
+    views = {names[i]: train[i] for i in held_out(cfg.num_train)}
+    for name, P in views.items():
+        write_image(scene_dir / "images" / name, render(g, cam, P).rgb_HW3)
+    write_queries(scene_dir / "queries_with_intrinsics.txt", {n: cam for n in views})
+    write_poses(scene_dir / "gt_test.txt", {n: rigid_from_matrix(P) for n, P in views.items()})
+    with atomic_path(scene_dir / "demo.json") as tmp:
+        tmp.write_text(json.dumps({"version": SCENE_VERSION, "synth": DEMO_SCENE, "queries": list(views),
+                                   "gaussians": len(g)}, indent=2) + "\n")
+    return scene_dir
+
+
+def _scene_ok(scene_dir: Path) -> bool:
+    try:
+        return json.loads((scene_dir / "demo.json").read_text()).get("version") == SCENE_VERSION
+    except (OSError, ValueError):
+        return False
+
+
 def run(work: str | Path | None = None, model: str | Path | None = None, oracle: bool = False,
         refine_iterations: int = 3, log=print) -> dict:
-    import json
-
-    from . import evaluate, localize, pnp, prep_gs, refine, synth
+    from . import evaluate, localize, pnp, prep_gs, refine
     from .geometry import read_poses, read_queries
     from .oracle import oracle_matches
 
     work = Path(work) if work else cache_dir()
     scene_dir = work / "scene"
-    if not (scene_dir / "synth.json").is_file():
+    if not _scene_ok(scene_dir):
         log(f"making the demo scene in {scene_dir} (once; later runs reuse it)")
-        synth.run(synth.preset("default", **DEMO_SCENE), scene_dir, overwrite=True)
+        make_scene(scene_dir)
     queries = read_queries(scene_dir / "queries_with_intrinsics.txt")
     gt = {n: r.matrix() for n, r in read_poses(scene_dir / "gt_test.txt").items()}
-    out = work / ("oracle" if oracle else "run")
+    if oracle:
+        out = work / "oracle"
+    else:  # one folder per model: localize's cached artifacts name the model they were made with
+        from .artifacts import sha256_file
+
+        out = work / f"run_{sha256_file(model)[:12]}"
     if oracle:
         log("ORACLE MATCHES: the 3D-2D matches are made from the ground-truth poses (with noise and 20% outliers),"
             " not by the network; this checks pnp, refine and evaluate only.")
@@ -49,9 +107,11 @@ def run(work: str | Path | None = None, model: str | Path | None = None, oracle:
         paths = localize.run(localize.LocalizeConfig(refine_iterations=refine_iterations), scene_dir / "scene.ply",
                              queries, scene_dir / "images", model, out)
         poses, final = paths["poses"], paths.get("refined", paths["poses"])
-    before = evaluate.run(evaluate.EvalConfig(), poses, scene_dir / "gt_test.txt", scene_name="demo room (pnp)")
+    before = evaluate.run(evaluate.EvalConfig(), poses, scene_dir / "gt_test.txt", out / "metrics_pnp.json",
+                          scene_name="demo room (pnp)")
     after = evaluate.run(evaluate.EvalConfig(), final, scene_dir / "gt_test.txt", out / "metrics.json",
                          plot=out / "cdf.png", scene_name="demo room")
+    info = json.loads((scene_dir / "demo.json").read_text())
     return {"oracle": oracle, "work": str(work), "pnp": before, "final": after, "metrics": str(out / "metrics.json"),
             "plot": str(out / "cdf.png"), "model": None if oracle else str(model),
-            "scene": json.loads((scene_dir / "synth.json").read_text())["counts"]}
+            "scene": {"gaussians": info["gaussians"], "queries": len(info["queries"])}}

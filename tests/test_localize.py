@@ -65,7 +65,7 @@ def test_demo_with_oracle_matches(demo_work):
     assert r.exit_code == 0, r.output
     assert "ORACLE MATCHES" in r.stderr
     res = json.loads(r.stdout)
-    assert res["oracle"] and res["final"]["num_localized"] == 10
+    assert res["oracle"] and res["final"]["num_localized"] == 19
     assert res["pnp"]["median_t_cm"] < 0.1 and res["final"]["median_t_cm"] < 0.1  # sub-millimetre
     assert (demo_work / "oracle" / "cdf.png").exists()
     assert set(read_poses(demo_work / "oracle" / "poses.txt")) == set(read_poses(demo_work / "scene" / "gt_test.txt"))
@@ -81,6 +81,12 @@ def test_the_shipped_model_is_there_and_small():
     assert size <= 50 * 2 ** 20
     model, model_id = load_model(path)
     assert model.cfg.name == "cpu" and len(model_id) == 64
+    from gsvisloc_cli.weights import shipped_model
+
+    room = shipped_model("demo_room")  # the demo's single-scene model, with how it was made
+    assert room is not None and load_model(room)[0].cfg.name == "cpu"
+    note = json.loads(room.with_suffix(".json").read_text())["provenance"]["note"]
+    assert "scripts/demo_model.sh" in note and "--minutes 30" in note
 
 
 def test_commands_take_the_shipped_model_by_default(small_room, tmp_path):
@@ -117,23 +123,32 @@ def test_a_missing_shipped_model_is_a_clear_error(monkeypatch, small_room, tmp_p
 
 
 @pytest.mark.slow
-def test_demo_with_the_shipped_model(demo_work):
-    """The demo runs the network chain with the shipped model on its room (seed 0, not a training scene). No
-    accuracy floor yet: the shipped model localizes 1 of the 10 demo views with 3 refine iterations (README: the
-    shipped model), one pose that a last-bit change of the CPU's arithmetic could flip."""
-    from gsvisloc_cli.weights import default_model
+def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_unseen_with_the_cross_scene_one(demo_work):
+    """`gsvisloc demo` runs the network chain with the demo room's single-scene model on the room's 19 held-out
+    mapping views (README: 89 % within 5 cm/5° after 3 GS-CPR iterations, PnP median 27 cm); `--unseen` with the
+    shipped cross-scene model, which never saw the room. The floor (half the views after refinement) sits well
+    below the measured figure so that a last-bit change of the CPU's arithmetic cannot flip it, and far above
+    what the cross-scene model does here."""
+    from gsvisloc_cli.weights import default_model, shipped_model
     from stages.artifacts import sha256_file
 
-    r = runner.invoke(app, ["demo", "--work", str(demo_work), "--refine-iterations", "1", "--json"])
+    r = runner.invoke(app, ["demo", "--work", str(demo_work), "--json"])
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
-    assert not res["oracle"] and res["model"] == str(default_model())
-    assert res["final"]["num_queries"] == 10
-    assert "ORACLE" not in r.stderr
-    with h5py.File(demo_work / "run" / "matches.h5") as f:  # the network's matches, one group per test view
+    room = shipped_model("demo_room")
+    assert not res["oracle"] and res["model"] == str(room) and "single-scene" in res["what"]
+    assert res["final"]["num_queries"] == 19 and res["pnp"]["num_queries"] == 19
+    assert res["final"]["recall"]["5cm_5deg"] >= 0.5
+    assert "ORACLE" not in r.stderr and "before refine" in r.stderr and "after refine" in r.stderr
+    with h5py.File(demo_work / f"run_{sha256_file(room)[:12]}" / "matches.h5") as f:  # the network's matches
         found = []
         f.visititems(lambda name, obj: found.append(name) if name.endswith("/keypoints") else None)
-        assert len(found) == 10 and f.attrs["model_id"] == sha256_file(default_model())
+        assert len(found) == 19 and f.attrs["model_id"] == sha256_file(room)
+    r = runner.invoke(app, ["demo", "--work", str(demo_work), "--unseen", "--refine-iterations", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert res["model"] == str(default_model()) and "never saw" in res["what"]
+    assert res["final"]["num_queries"] == 19
 
 
 def test_shipped_model_scripts_orbit_eval_package(tiny_synth, tiny_model, tmp_path):
