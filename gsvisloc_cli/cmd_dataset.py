@@ -9,7 +9,8 @@ import typer
 
 from .app import DebugOpt, JsonOpt, OverwriteOpt, QuietOpt, app, guarded
 
-dataset_app = typer.Typer(help="Turn a downloaded benchmark scene into a gsvisloc scene folder: images/, "
+dataset_app = typer.Typer(help="Turn a downloaded benchmark scene, or a 3DGS training output (INRIA, "
+                               "nerfstudio splatfacto), into a gsvisloc scene folder: images/, "
                                "sparse/0 (train, the input of 3DGS training), sparse_test/0, "
                                "queries_with_intrinsics.txt, gt_{train,test}.txt.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
@@ -29,8 +30,8 @@ def _write(adapted, output: Path, copy_images: bool, overwrite: bool, json_out: 
         err.print(f"{output}: {s['dataset']} {s['scene']}: {s['train_views']} train + {s['test_views']} test "
                   f"views, {s['init_points']:,} initial points")
         for n in s["notes"]:
-            err.print(f"  note: {n}")
-        err.print(f"  next: {s['next']}")
+            err.print(f"  note: {n}", soft_wrap=True)
+        err.print(f"  next: {s['next']}", soft_wrap=True)
     if json_out:
         print_json(s)
 

@@ -192,8 +192,6 @@ def read_inria(out_dir: str | Path, source: str | Path | None = None, images: st
             cam = scaled_camera(cam, w, h)
         views.append(View(name, folder / name, cam, M))
     views.sort(key=lambda v: v.name)
-    if any(w != views[0].camera.width for w in (v.camera.width for v in views)):
-        notes.append("images of several sizes")
     train = [v for i, v in enumerate(views) if i % 8]
     test = [v for i, v in enumerate(views) if i % 8 == 0]
     notes.append("every 8th view (by name) held out, as INRIA's --eval" + (
