@@ -21,7 +21,7 @@ from typing import Callable
 
 from ..errors import InputError
 from .atomic import atomic_path
-from .hashcache import id_algorithm, scene_digest, sha256_file
+from .hashcache import id_algorithm, sha256_file
 
 SCHEMA_VERSION = 1
 REQUIRED = {

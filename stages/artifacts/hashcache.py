@@ -1,7 +1,7 @@
 """Digests of large input files (sha256, BLAKE3), remembered by file identity so that a rerun does not hash again.
 
 A scene's ``scene_id`` is :func:`scene_digest`: ``"blake3:" + hex`` of the source file's bytes (BLAKE3,
-multithreaded over a memory map: 0.05 s for a 248 MB PLY where sha256 takes 0.2-0.4 s). Artifacts written before
+multithreaded over a memory map: 0.022 s for a 248 MB PLY on 2 cores where sha256 takes 0.18 s). Artifacts written before
 it carry a bare hex sha256 as their id; :func:`id_algorithm` tells which, and a scene is compared with such an
 artifact by hashing it with that artifact's algorithm, so same bytes still means same id.
 
