@@ -125,8 +125,11 @@ def test_inria_bad_input_is_refused_with_the_reason(inria, tmp_path):
     refused("disagree on its pose")
     images_txt.write_text(text)
     # an image the cameras name is gone
-    (_source(inria) / "images" / "train_002.png").unlink()
+    gone = _source(inria) / "images" / "train_002.png"
+    target = gone.readlink()
+    gone.unlink()
     refused("'train_002', which is not in the image folder")
+    gone.symlink_to(target)
     # the latest iteration folder without its PLY (an interrupted save)
     (inria / "point_cloud" / "iteration_40000").mkdir()
     r = runner.invoke(app, ["dataset", "inria", str(inria), "-o", str(tmp_path / "d")])
@@ -134,7 +137,9 @@ def test_inria_bad_input_is_refused_with_the_reason(inria, tmp_path):
     # trained elsewhere: source_path does not exist here
     shutil.rmtree(inria / "point_cloud" / "iteration_40000")
     (inria / "cfg_args").write_text(cfg.replace(str(_source(inria)), "/nowhere/data"))
-    refused("pass --source")
+    refused("--source DIR -o SCENE_DIR")
+    r = runner.invoke(app, ["dataset", "inria", str(inria), "--source", str(_source(inria)), "-o", str(tmp_path / "d")])
+    assert r.exit_code == 0, r.output  # --source says where the data is now
 
 
 def test_train_and_localize_take_the_inria_output_folder(inria, tmp_path):

@@ -132,15 +132,18 @@ def read_inria(out_dir: str | Path, source: str | Path | None = None, images: st
     if (out / "cfg_args").is_file():
         cfg = parse_cfg_args(out / "cfg_args")
     elif source is None:
-        raise InputError("no cfg_args (which names the training images); pass --source COLMAP_FOLDER", out)
+        raise InputError("no cfg_args (which names the training images): gsvisloc dataset inria OUT --source "
+                         "COLMAP_FOLDER -o SCENE_DIR", out)
     if source is None and "source_path" not in cfg:
-        raise InputError("cfg_args names no source_path; pass --source COLMAP_FOLDER", out / "cfg_args")
+        raise InputError("cfg_args names no source_path: gsvisloc dataset inria OUT --source COLMAP_FOLDER "
+                         "-o SCENE_DIR", out / "cfg_args")
     src = Path(source if source is not None else cfg["source_path"])
     if not src.is_absolute():
         src = (out / src) if source is None else src.resolve()
     folder = src / (images or cfg.get("images") or "images")
     if not folder.is_dir():
-        hint = "" if source is not None else " (cfg_args' source_path; pass --source where the data is on this machine)"
+        hint = "" if source is not None else (" (cfg_args' source_path; for data elsewhere on this machine: gsvisloc "
+                                              "dataset inria OUT --source DIR -o SCENE_DIR, then use SCENE_DIR)")
         raise InputError(f"the training images are not here{hint}", folder)
     index = _image_index(folder)
     notes = [f"3DGS: {ply.relative_to(out)}", f"images: {folder}"]
