@@ -110,16 +110,10 @@ def _image_index(folder: Path) -> dict[str, list[str]]:
     return index
 
 
-def _pose_gap(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """(centre distance, rotation angle in degrees) between two cam_from_world (3, 4)."""
-    ca, cb = -a[:, :3].T @ a[:, 3], -b[:, :3].T @ b[:, 3]
-    cos = np.clip((np.trace(a[:, :3].T @ b[:, :3]) - 1) / 2, -1, 1)
-    return float(np.linalg.norm(ca - cb)), float(np.degrees(np.arccos(cos)))
-
-
 def read_inria(out_dir: str | Path, source: str | Path | None = None, images: str | None = None) -> Adapted:
     """An INRIA output folder as train/test views (see the module docstring). ``source`` / ``images`` replace
     cfg_args' ``source_path`` / ``images`` (a model trained on another machine)."""
+    from ..evaluate import pose_errors
     from ..gaussians import resolve_scene_path
     from ..geometry import make_camera, scaled_camera
 
@@ -180,7 +174,7 @@ def read_inria(out_dir: str | Path, source: str | Path | None = None, images: st
             if hit is None:
                 raise InputError(f"image {c['name']!r} of cameras.json is not in the COLMAP model", src / "sparse" / "0")
             _, cam, M_colmap = hit
-            dc, dr = _pose_gap(M, M_colmap)
+            dc, dr = pose_errors(M, M_colmap)
             if dc > 1e-5 * extent or dr > 1e-3:
                 raise InputError(f"image {c['name']!r}: cameras.json and sparse/0 disagree on its pose by "
                                  f"{dc:.3g} units / {dr:.3g}° (images renamed, or a different COLMAP model?)", src)
