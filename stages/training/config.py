@@ -20,7 +20,7 @@ RECIPES = {
 
 # What a checkpoint written before a field existed was trained with (from_json fills these in, so that an old
 # run's trajectory and a resumed old run stay what they were).
-LEGACY = dict(schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
+LEGACY = dict(amp=None, frame_aug=0.0, schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
               negatives=0.0, minutes=None)
 
 
@@ -43,6 +43,10 @@ class TrainConfig:
     augment: float = 0.0         # probability that a view is zoomed / cropped / rotated (0: never)
     aug_zoom: float = 1.3        # largest zoom (the crop is 1/zoom of the image on each axis)
     aug_rotate: float = 10.0     # largest in-plane rotation, degrees
+    frame_aug: float = 0.0       # probability, per scene and epoch, that the scene and its cameras move to a
+    #                              random frame (uniform rotation, scale 2^U(-frame_scale, frame_scale)): a
+    #                              scene's world frame is arbitrary, so a cross-scene model must not learn it
+    frame_scale: float = 1.0
     coarse_target: str = "soft"  # exact: -log S at the point's cell (the paper) | soft: cross-entropy with a
     #                              Gaussian target over the 3 x 3 cells around it (neighbours are not strangers)
     soft_sigma: float = 4.0      # its standard deviation, network pixels (half a coarse cell)
@@ -56,6 +60,7 @@ class TrainConfig:
     val_thresholds: tuple[float, ...] = (0.0, 0.1, 0.3)  # 0: every mutual nearest neighbour
     rel_tol: float = 0.05        # occlusion test: |z - rendered depth| <= max(rel_tol * depth, abs_tol)
     abs_tol_voxels: float = 1.0  # abs_tol in units of the encoder's last voxel size
+    amp: str | None = None       # "bf16": the forward pass under bfloat16 autocast (for GPUs); None: float32
     checkpoint_every: int = 50
     seed: int = 0
     init_from: str | None = None  # sha256 of the model checkpoint the weights start from (None: random init)
@@ -71,8 +76,12 @@ class TrainConfig:
             raise InputError(f"coarse_target {self.coarse_target!r}: expected exact or soft")
         if self.schedule not in ("constant", "cosine"):
             raise InputError(f"--schedule {self.schedule!r}: expected constant or cosine")
+        if not 0.0 <= self.frame_aug <= 1.0 or self.frame_scale < 0:
+            raise InputError("frame_aug must be in [0, 1] and frame_scale not negative")
         if not 0.0 <= self.augment <= 1.0 or self.aug_zoom < 1.0:
             raise InputError("--augment must be in [0, 1] and the zoom at least 1")
+        if self.amp not in (None, "bf16"):
+            raise InputError(f"amp {self.amp!r}: expected bf16 (or none)")
         if self.minutes is not None and self.minutes < 0:
             raise InputError(f"--minutes {self.minutes} must not be negative")
 

@@ -117,13 +117,38 @@ class Trainer:
         self.prep_seconds = time.monotonic() - t0  # counted into train_seconds when fit starts
 
     # ---------------------------------------------------------------- data
+    def _frame(self, si: int, epoch: int):
+        """The epoch's frame augmentation of scene si: (scale, R, t), or None (its own frame; validation, epoch
+        -1, always)."""
+        if epoch < 0 or self.cfg.frame_aug <= 0:
+            return None
+        from ..gaussians.transform import random_similarity
+
+        rng = rng_for(self.cfg.seed, epoch, si, 13)
+        return random_similarity(rng, self.cfg.frame_scale) if rng.uniform() < self.cfg.frame_aug else None
+
     def _scene_input(self, s, si: int, epoch: int):
         from ..nets.model import prepare_scene
 
         if epoch not in s.prepared:
             seed = int(rng_for(self.cfg.seed, epoch, si).integers(1 << 31))
-            s.prepared = {epoch: prepare_scene(s.gaussians, self.mcfg, seed=seed)}
+            frame, g = self._frame(si, epoch), s.gaussians
+            if frame is not None:
+                from ..gaussians.transform import transform_gaussians
+
+                g = transform_gaussians(g, *frame)
+            s.prepared = {epoch: prepare_scene(g, self.mcfg, seed=seed)}
         return s.prepared[epoch]
+
+    def _view_geometry(self, s, si: int, epoch: int, view) -> tuple[np.ndarray, np.ndarray]:
+        """The view's cam_from_world and depth map in the frame of the epoch's scene input."""
+        depth = view_depth(self.run_dir, s, view)
+        frame = self._frame(si, epoch)
+        if frame is None:
+            return view.cam_from_world, depth
+        from ..gaussians.transform import transform_camera_pose
+
+        return transform_camera_pose(view.cam_from_world, *frame), depth * np.float32(frame[0])
 
     def _epoch_batches(self, epoch: int, this_rank: bool = True) -> list[list[int]]:
         key = (epoch, this_rank, self.rank, self.world)
@@ -146,6 +171,17 @@ class Trainer:
             g["lr"] = self.cfg.lr * f
         return self.cfg.lr * f
 
+    def _autocast(self):
+        """bfloat16 autocast of the network's forward pass when ``amp="bf16"`` (GPU runs; optimizer state and
+        losses stay float32), else nothing."""
+        import contextlib
+
+        import torch
+
+        if self.cfg.amp is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=str(self.device).split(":")[0], dtype=torch.bfloat16)
+
     def train_step(self, epoch: int, k: int, update: bool = True) -> dict:
         """Step k of epoch: one scene encoding, ``batch_size`` views; returns the logged numbers.
         ``update=False`` only evaluates the loss of that step (same inputs, no optimizer step)."""
@@ -165,7 +201,8 @@ class Trainer:
         s = self.train_scenes[si]
         rng = rng_for(cfg.seed, epoch, k, 7)
         scene_in = self._scene_input(s, si, epoch)
-        Q, F, anchor = self.model.encode_scene(scene_in)
+        with self._autocast():
+            Q, F, anchor = self.model.encode_scene(scene_in)
         q_np = Q.detach().cpu().numpy()
         voxel = scene_in.pyramid.voxels[-1]
         imgs, gb, gi, gj, gxy, fsel = [], [], [], [], [], []
@@ -174,8 +211,9 @@ class Trainer:
             view = s.data.train[vi]
             img, A = load_view(cfg, view, self.net_wh, rng)
             imgs.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))
-            gt = gt_matches(q_np, view.cam_from_world, view.camera, self.net_wh, view_depth(self.run_dir, s, view),
-                            cfg.rel_tol, cfg.abs_tol_voxels * voxel, net_from_img=A)
+            cam_from_world, depth = self._view_geometry(s, si, epoch, view)
+            gt = gt_matches(q_np, cam_from_world, view.camera, self.net_wh, depth, cfg.rel_tol,
+                            cfg.abs_tol_voxels * voxel, net_from_img=A)
             sel = rng.permutation(len(gt.i_ids))[: cfg.max_fine] if train_fine else np.zeros(0, int)
             fsel.append(sel + sum(len(x) for x in gi))
             gb.append(np.full(len(gt.i_ids), b))
@@ -185,8 +223,10 @@ class Trainer:
         T = lambda parts: torch.as_tensor(np.concatenate(parts), device=self.device)  # noqa: E731
         gb, gi, gj, gxy, fsel = T(gb).long(), T(gi).long(), T(gj).long(), T(gxy).float(), T(fsel).long()
         centre = torch.as_tensor(scene_in.centre_3, device=self.device)
-        out = self.model.forward_train(torch.stack(imgs).to(self.device), Q, F, centre, scene_in.extent,
-                                       gb[fsel], gi[fsel], gj[fsel], anchor)
+        with self._autocast():
+            out = self.model.forward_train(torch.stack(imgs).to(self.device), Q, F, centre, scene_in.extent,
+                                           gb[fsel], gi[fsel], gj[fsel], anchor)
+        out = {k: v.float() for k, v in out.items()}  # the losses in float32
         coarse_wh = (self.net_wh[0] // 8, self.net_wh[1] // 8)
         if cfg.coarse_target == "soft":
             lc = soft_coarse_loss(out["log_conf"], gb, gi, gj, gxy, coarse_wh, cfg.soft_sigma)
