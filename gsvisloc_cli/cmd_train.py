@@ -53,8 +53,13 @@ def train_cmd(
                                                      "minutes in RUN/snapshots/ (for a learning curve)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
-    init_from: Optional[Path] = typer.Option(None, "--init-from", help="Start from this model checkpoint's weights "
-                                             "(fine-tuning, e.g. from `gsvisloc_cli/weights/default.safetensors`)."),
+    init_from: Optional[str] = typer.Option(None, "--init-from", metavar="CKPT|default",
+                                            help="Start from this model checkpoint's weights, with a fresh optimizer "
+                                                 "(fine-tuning). 'default' names the shipped cross-scene model: "
+                                                 "`--init-from default --minutes 10` is the quick way into a new "
+                                                 "scene (README). Its architecture must be this run's (the preset "
+                                                 "and --set model keys); inference settings (theta_c, image size) "
+                                                 "may differ."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
     settings: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE",
                                                  help="Any training or model setting, for experiments (e.g. "
@@ -73,12 +78,13 @@ def train_cmd(
     from .console import err, print_json, warn
 
     w, h = parse_image_size(image_size)
+    init_path = _init_path(init_from)
     train_set, model_set = _parse_settings(settings or [])
     cfg = TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
                                  image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
                                  scene_encoder=scene_encoder, align=False if no_align else None,
                                  fine_level=False if coarse_only else None, schedule=schedule, augment=augment,
-                                 minutes=minutes, init_from=None if init_from is None else _sha256(init_from))
+                                 minutes=minutes, init_from=None if init_path is None else _sha256(init_path))
     cfg = cfg.with_(**train_set)
     model_config = None
     if model_set:
@@ -94,11 +100,11 @@ def train_cmd(
     quiet = quiet or rank != 0  # under torchrun only rank 0 talks
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device), init_from=init_from,
+        tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device), init_from=init_path,
                      model_config=model_config,
                      log=(lambda s: None) if quiet else (lambda s: err.print(s, soft_wrap=True)))
     for c in caught:
-        if not quiet and init_from is None and "random initialisation" in str(c.message):
+        if not quiet and init_path is None and "random initialisation" in str(c.message):
             warn(str(c.message))
     if resume and tr.resume():
         err.print(f"resumed at epoch {tr.epoch}, step {tr.global_step} ({tr.train_seconds / 60:.1f} minutes "
@@ -161,6 +167,18 @@ def _parse_settings(items: list[str]) -> tuple[dict, dict]:
         else:
             raise InputError(f"--set {key!r}: not a training or model setting")
     return out
+
+
+def _init_path(value: str | None) -> Path | None:
+    """``--init-from``: a checkpoint path, or the name of a shipped model (``default``) when no such file exists."""
+    if value is None:
+        return None
+    from .weights import resolve_model, shipped_names
+
+    p = Path(value)
+    if value in shipped_names() and not p.exists():
+        return resolve_model(None, value)
+    return p
 
 
 def _sha256(path: Path) -> str:
