@@ -123,12 +123,11 @@ def test_a_missing_shipped_model_is_a_clear_error(monkeypatch, small_room, tmp_p
 
 
 @pytest.mark.slow
-def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_unseen_with_the_cross_scene_one(demo_work):
+def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_cross_scene_one(demo_work):
     """`gsvisloc demo` runs the network chain with the demo room's single-scene model on the room's 19 held-out
-    mapping views (README: 89 % within 5 cm/5° after 3 GS-CPR iterations, PnP median 27 cm); `--unseen` with the
-    shipped cross-scene model, which never saw the room. The floor (half the views after refinement) sits well
-    below the measured figure so that a last-bit change of the CPU's arithmetic cannot flip it, and far above
-    what the cross-scene model does here."""
+    mapping views (README: 89 % within 5 cm/5° after 3 GS-CPR iterations, PnP median 27 cm); `--cross-scene`
+    (also spelled `--unseen`) with the shipped cross-scene model. The floor (half the views after refinement)
+    sits well below the measured figure so that a last-bit change of the CPU's arithmetic cannot flip it."""
     from gsvisloc_cli.weights import default_model, shipped_model
     from stages.artifacts import sha256_file
 
@@ -144,10 +143,10 @@ def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_unseen_with_
         found = []
         f.visititems(lambda name, obj: found.append(name) if name.endswith("/keypoints") else None)
         assert len(found) == 19 and f.attrs["model_id"] == sha256_file(room)
-    r = runner.invoke(app, ["demo", "--work", str(demo_work), "--unseen", "--refine-iterations", "1", "--json"])
+    r = runner.invoke(app, ["demo", "--work", str(demo_work), "--cross-scene", "--refine-iterations", "1", "--json"])
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
-    assert res["model"] == str(default_model()) and "never saw" in res["what"]
+    assert res["model"] == str(default_model()) and "cross-scene" in res["what"]
     assert res["final"]["num_queries"] == 19
 
 

@@ -1,5 +1,6 @@
 """Training: ground truth, losses, learning, resume."""
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -328,6 +329,52 @@ def test_init_from_starts_at_the_checkpoints_weights(tiny_synth, tmp_path):
                 model_config=TINY.with_(coarse_dim=TINY.coarse_dim * 2), init_from=ckpt)
 
 
+def test_init_from_a_checkpoint_with_other_inference_settings(tiny_synth, tmp_path):
+    """theta_c and the image size are inference settings: a checkpoint that keeps theta_c = 0.3 and was trained at
+    another size fine-tunes into a theta_c = 0 run, which keeps its own settings."""
+    import json
+
+    from stages.artifacts import sha256_file
+    from stages.nets.weights import read_model_json, save_model
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a = Trainer(TrainConfig(epochs=1), [tiny_synth], tmp_path / "a",
+                    model_config=TINY.with_(threshold=0.3, image_width=TINY.image_width * 2))
+        ckpt = save_model(a.model, tmp_path / "theta03.safetensors")
+        assert read_model_json(ckpt)["threshold"] == 0.3
+        b = Trainer(TrainConfig(epochs=1, init_from=sha256_file(ckpt), minutes=0), [tiny_synth], tmp_path / "b",
+                    model_config=TINY.with_(threshold=0.0), init_from=ckpt)
+    for k, va in a.model.state_dict().items():
+        torch.testing.assert_close(va, b.model.state_dict()[k], rtol=0, atol=0, msg=k)
+    b.fit()
+    meta = json.loads((tmp_path / "b" / "last.json").read_text())
+    assert meta["model"]["threshold"] == 0.0 and meta["model"]["image_width"] == TINY.image_width
+
+
+def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
+    """`--init-from default` fine-tunes the shipped cross-scene model (the cpu preset's architecture); a path
+    that does not exist is bad input, not the shipped model."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from gsvisloc_cli.app import app
+    from gsvisloc_cli.weights import shipped_model
+    from stages.artifacts import sha256_file
+
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(run), "--image-size", "160x120",
+                                 "--minutes", "0", "--init-from", "default", "-q"])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((run / "last.json").read_text())
+    assert meta["train"]["config"]["init_from"] == sha256_file(shipped_model("default"))
+    assert meta["train"]["global_step"] == 1 and meta["model"]["name"] == "cpu"
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "b"), "--init-from",
+                                 str(tmp_path / "nope.safetensors"), "-q"])
+    assert r.exit_code == 2 and "not found" in r.output
+
+
 def test_several_scenes_every_view_once_per_epoch_in_one_scene_batches(tiny_synth, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -366,3 +413,51 @@ def test_cli_set_overrides_training_and_model_settings(tiny_synth, tmp_path):
     assert meta["model"]["dustbin"] is False and meta["model"]["num_points"] == 150
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "b"), "--set", "nope=1"])
     assert r.exit_code == 2 and "not a training or model setting" in r.output
+
+
+def test_bf16_autocast_step_matches_float32(tiny_synth, tmp_path):
+    """amp=bf16 (GPU runs; autocast exists on CPU too) gives the float32 step's loss to bf16 precision, and the
+    weights stay float32."""
+    a = make_trainer(tiny_synth, tmp_path / "a", colour_jitter=0.0)
+    b = make_trainer(tiny_synth, tmp_path / "b", colour_jitter=0.0, amp="bf16")
+    la, lb = a.train_step(0, 0, update=False), b.train_step(0, 0, update=False)
+    assert np.isfinite(lb["loss"]) and lb["num_gt"] == la["num_gt"]
+    assert lb["loss"] == pytest.approx(la["loss"], rel=0.05)
+    with b._autocast():
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.bfloat16  # the step did run under autocast
+    with a._autocast():
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
+    b.train_step(0, 0)
+    assert all(p.dtype == torch.float32 for p in b.model.parameters())
+    with pytest.raises(Exception, match="amp"):
+        TrainConfig(amp="fp8")
+
+
+def test_train_cross_gpu_script_first_steps_on_cpu(tmp_path):
+    """scripts/train_cross_gpu.sh end to end at a tiny size on the CPU: it makes its scenes in parallel, takes one
+    cross-mode bf16 step from the demo room's model (the shipped architecture) and leaves the weights under OUT in
+    pieces that join back into a loadable model."""
+    import json
+    import os
+    import subprocess
+
+    from stages.nets.weights import load_model
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "out"
+    env = dict(os.environ, WORK=str(tmp_path / "work"), ROOMS="2", OBJECTS="1", VIEWS="4", GAUSSIANS="3000",
+               VAL_TRAIN="2", VAL_VIEWS="2", VAL_GAUSSIANS="3000", BATCH="2", DEVICE="cpu")
+    r = subprocess.run(["bash", str(root / "scripts" / "train_cross_gpu.sh"), str(out), "0"], cwd=root, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert len(list((tmp_path / "work" / "cross" / "train").iterdir())) == 3
+    parts = sorted(out.glob("model.safetensors.part*"))
+    assert len(parts) >= 2 and all(p.stat().st_size <= 15 * 2**20 for p in parts)  # each comes back from $OUT
+    joined = tmp_path / "model.safetensors"
+    joined.write_bytes(b"".join(p.read_bytes() for p in parts))
+    (tmp_path / "model.json").write_text((out / "model.json").read_text())
+    model, _ = load_model(joined)
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["train"]["global_step"] == 1 and meta["train"]["config"]["amp"] == "bf16"
+    assert meta["train"]["config"]["mode"] == "cross" and meta["train"]["config"]["frame_aug"] == 1.0
+    assert model.cfg.name == "cpu"
