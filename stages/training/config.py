@@ -20,8 +20,8 @@ RECIPES = {
 
 # What a checkpoint written before a field existed was trained with (from_json fills these in, so that an old
 # run's trajectory and a resumed old run stay what they were).
-LEGACY = dict(amp=None, frame_aug=0.0, schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
-              negatives=0.0, minutes=None)
+LEGACY = dict(schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
+              negatives=0.0, minutes=None, frame_aug=0.0, amp=None)
 
 
 @dataclass(frozen=True)
