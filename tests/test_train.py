@@ -8,7 +8,6 @@ import torch
 
 from conftest import TINY
 from stages.data.gt import gt_matches
-from stages.nets.config import preset
 from stages.nets.losses import coarse_loss, fine_loss
 from stages.train import TrainConfig, Trainer
 
