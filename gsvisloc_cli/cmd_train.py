@@ -170,15 +170,15 @@ def _parse_settings(items: list[str]) -> tuple[dict, dict]:
 
 
 def _init_path(value: str | None) -> Path | None:
-    """``--init-from``: a checkpoint path, or the name of a shipped model (``default``) when no such file exists."""
+    """``--init-from``: a checkpoint path, or the name of a model in the shipped weights folder (``default``,
+    ``demo_room``) when no such file exists."""
     if value is None:
         return None
-    from .weights import resolve_model, shipped_names
+    from .weights import shipped_model
 
     p = Path(value)
-    if value in shipped_names() and not p.exists():
-        return resolve_model(None, value)
-    return p
+    shipped = None if p.exists() or p.name != value else shipped_model(value)
+    return shipped or p
 
 
 def _sha256(path: Path) -> str:

@@ -4,8 +4,9 @@ import warnings
 import numpy as np
 import pytest
 
-from stages.gaussians.transform import (quat_from_matrix, random_similarity, sh_basis, sh_rotation,
-                                        transform_camera_pose, transform_gaussians)
+from stages.geometry.poses import wxyz_from_rotmat as quat_from_matrix
+from stages.gaussians.transform import (random_similarity, sh_basis, sh_rotation, transform_camera_pose,
+                                        transform_gaussians)
 
 
 def _rot(axis, deg):

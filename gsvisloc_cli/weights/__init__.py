@@ -16,11 +16,6 @@ def shipped_model(name: str = "default") -> Path | None:
     return p if p.is_file() and p.with_suffix(".json").is_file() else None
 
 
-def shipped_names() -> tuple[str, ...]:
-    """The names ``--init-from`` (and ``resolve_model``) take for the shipped models."""
-    return ("default", "demo_room")
-
-
 def default_model() -> Path | None:
     return shipped_model("default")
 

@@ -11,6 +11,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 SH_C0 = 0.28209479177387814  # Y_0^0 = 1 / (2 sqrt(pi))
+# degrees 1-3 of the real SH basis, in the 3DGS order and signs (the rasterizer's kernels and the frame transform)
+SH_C1 = 0.4886025119029199
+SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
+SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
 NUM_SH_BY_DEGREE = {0: 1, 1: 4, 2: 9, 3: 16}
 
 

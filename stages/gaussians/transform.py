@@ -9,12 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import Gaussians
-
-_C1 = 0.4886025119029199
-_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
-       1.445305721320277, -0.5900435899266435)
+from ..geometry.poses import rotmat_from_wxyz, wxyz_from_rotmat
+from .model import SH_C0, SH_C1, SH_C2, SH_C3, Gaussians
 
 
 def sh_basis(d_M3: np.ndarray) -> np.ndarray:
@@ -23,11 +19,11 @@ def sh_basis(d_M3: np.ndarray) -> np.ndarray:
     x, y, z = d_M3[:, 0], d_M3[:, 1], d_M3[:, 2]
     xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
     return np.stack([
-        np.full_like(x, 0.28209479177387814), -_C1 * y, _C1 * z, -_C1 * x,
-        _C2[0] * xy, _C2[1] * yz, _C2[2] * (2 * zz - xx - yy), _C2[3] * xz, _C2[4] * (xx - yy),
-        _C3[0] * y * (3 * xx - yy), _C3[1] * xy * z, _C3[2] * y * (4 * zz - xx - yy),
-        _C3[3] * z * (2 * zz - 3 * xx - 3 * yy), _C3[4] * x * (4 * zz - xx - yy), _C3[5] * z * (xx - yy),
-        _C3[6] * x * (xx - 3 * yy)], 1)
+        np.full_like(x, SH_C0), -SH_C1 * y, SH_C1 * z, -SH_C1 * x,
+        SH_C2[0] * xy, SH_C2[1] * yz, SH_C2[2] * (2 * zz - xx - yy), SH_C2[3] * xz, SH_C2[4] * (xx - yy),
+        SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * xy * z, SH_C3[2] * y * (4 * zz - xx - yy),
+        SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy), SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
+        SH_C3[6] * x * (xx - 3 * yy)], 1)
 
 
 def sh_rotation(R_33: np.ndarray, degree: int = 3) -> np.ndarray:
@@ -46,17 +42,6 @@ def sh_rotation(R_33: np.ndarray, degree: int = 3) -> np.ndarray:
     return M
 
 
-def quat_from_matrix(R_33: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix."""
-    R = np.asarray(R_33, np.float64)
-    w = np.sqrt(max(0.0, 1.0 + np.trace(R))) / 2
-    x = np.copysign(np.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = np.copysign(np.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = np.copysign(np.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
-
-
 def quat_multiply(a_4: np.ndarray, b_N4: np.ndarray) -> np.ndarray:
     """a * b for one quaternion a and (N, 4) quaternions b, (w, x, y, z)."""
     w1, x1, y1, z1 = a_4
@@ -70,7 +55,7 @@ def transform_gaussians(g: Gaussians, scale: float, R_33: np.ndarray, t_3: np.nd
     R = np.asarray(R_33, np.float64)
     if abs(np.linalg.det(R) - 1.0) > 1e-6 or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or scale <= 0:
         raise ValueError("transform_gaussians needs a proper rotation and a positive scale")
-    q = quat_multiply(quat_from_matrix(R), g.quats_N4.astype(np.float64))
+    q = quat_multiply(wxyz_from_rotmat(R), g.quats_N4.astype(np.float64))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     k = g.sh_NK3.shape[1]
     M = sh_rotation(R, int(round(np.sqrt(k))) - 1)
@@ -93,9 +78,5 @@ def transform_camera_pose(cam_from_world_34: np.ndarray, scale: float, R_33: np.
 def random_similarity(rng: np.random.Generator, max_log2_scale: float = 1.0) -> tuple[float, np.ndarray, np.ndarray]:
     """A uniformly random rotation, a log-uniform scale in [2^-m, 2^m] and no translation (the network sees
     coordinates relative to the scene's own centre)."""
-    q = rng.normal(size=4)
-    w, x, y, z = q / np.linalg.norm(q)
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    R = rotmat_from_wxyz(rng.normal(size=4))  # a normalized Gaussian 4-vector is a uniform rotation
     return float(2.0 ** rng.uniform(-max_log2_scale, max_log2_scale)), R, np.zeros(3)
