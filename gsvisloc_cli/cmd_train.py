@@ -23,7 +23,8 @@ def train_cmd(
     test_scenes: Optional[List[Path]] = typer.Option(None, "--test-scenes", help="cross mode: held-out scenes."),
     epochs: Optional[int] = typer.Option(None, help="Epochs (passes over every training view; default: the "
                                                     "recipe's, cpu 1000: --minutes ends the run, paper 100)."),
-    lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: the recipe's, cpu 3e-4, paper 1e-4)."),
+    lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: the recipe's, cpu 1e-3, paper "
+                                                  "1e-4; with --init-from cpu 3e-4, paper 1e-4)."),
     batch_size: Optional[int] = typer.Option(None, help="Views per step, sharing one scene encoding (default: "
                                                         "the recipe's, cpu 4, paper 1)."),
     schedule: Optional[str] = typer.Option(None, help="Learning rate: cosine (warm-up, then decay to 5 % over "
@@ -55,11 +56,10 @@ def train_cmd(
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
     init_from: Optional[str] = typer.Option(None, "--init-from", metavar="CKPT|default",
                                             help="Start from this model checkpoint's weights, with a fresh optimizer "
-                                                 "(fine-tuning). 'default' names the shipped cross-scene model: "
-                                                 "`--init-from default --minutes 10` is the quick way into a new "
-                                                 "scene (README). Its architecture must be this run's (the preset "
-                                                 "and --set model keys); inference settings (theta_c, image size) "
-                                                 "may differ."),
+                                                 "(fine-tuning). 'default' names the shipped cross-scene model "
+                                                 "(README: 10 minutes of it against 10 from scratch). The run "
+                                                 "takes the checkpoint's architecture (--set model keys on top "
+                                                 "must not change it; the preset gives the training recipe)."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
     settings: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE",
                                                  help="Any training or model setting, for experiments (e.g. "
@@ -87,11 +87,18 @@ def train_cmd(
                                  minutes=minutes, init_from=None if init_path is None else _sha256(init_path))
     cfg = cfg.with_(**train_set)
     model_config = None
-    if model_set:
+    if model_set or init_path is not None:
+        from stages.nets.config import ModelConfig
         from stages.nets.config import preset as model_preset
+        from stages.nets.weights import read_model_json
 
+        # fine-tuning keeps the architecture of the model it starts from (the preset's may have changed since),
+        # with the preset's theta_c: a fine-tuned model's confidences are those of a short run
+        base = model_preset(preset)
+        if init_path is not None:
+            base = ModelConfig.from_json(read_model_json(init_path)).with_(threshold=base.threshold)
         try:
-            model_config = model_preset(preset).with_(**model_set)
+            model_config = base.with_(**model_set)
         except (TypeError, ValueError) as e:
             raise InputError(f"--set: {e}") from None
     if (output / "last.safetensors").exists() and not resume:

@@ -10,9 +10,9 @@
 # Environment: WORK (scratch folder, default /tmp/gsvisloc_cross), WHEELS (a folder of wheels for packages the
 #   machine lacks: pycolmap, plyfile, blake3; installed with --no-index into WORK/site), ROOMS, OBJECTS, VIEWS,
 #   GAUSSIANS (the scene set, scripts/cross_scenes.sh; defaults 240, 100, 16, 60000), BATCH (default 8),
-#   DEVICE (default cuda; cpu for the test of the first steps), INIT (default demo_room), PRESET (default cpu:
-#   the shipped model's architecture, so that `train --init-from default` fine-tunes it on a CPU), EXTRA (more
-#   `gsvisloc train` flags).
+#   DEVICE (default cuda; cpu for the test of the first steps), INIT (default demo_room: the run takes its
+#   architecture, the shipped one), PRESET (default cpu: the training recipe), EXTRA (more `gsvisloc train`
+#   flags).
 # Nothing here reaches a network: a machine without the packages needs WHEELS (`pip download pycolmap plyfile
 # blake3 --no-deps -d wheels` on a machine with the same Python).
 set -euo pipefail

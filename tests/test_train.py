@@ -111,6 +111,15 @@ def test_lr_schedule_warms_up_and_decays_over_steps_or_minutes():
     assert lr_factor(TrainConfig(schedule="constant", warmup_steps=0), 7, 10, 1e9) == 1.0
 
 
+def test_fine_tuning_takes_its_own_learning_rate_unless_one_is_given():
+    from stages.training.config import FINETUNE_LR, RECIPES
+
+    assert TrainConfig.for_preset("cpu").lr == RECIPES["cpu"]["lr"] == 1e-3
+    assert TrainConfig.for_preset("cpu", init_from="ab" * 32).lr == FINETUNE_LR["cpu"] == 3e-4
+    assert TrainConfig.for_preset("cpu", init_from="ab" * 32, lr=2e-3).lr == 2e-3
+    assert TrainConfig.for_preset("paper", init_from="ab" * 32).lr == 1e-4
+
+
 def test_augmentation_moves_image_and_targets_together():
     """A bright dot in the photo lands, after the augmentation's warp, where the affine map sends its pixel."""
     from stages.training.data import augment_affine, warp_image
@@ -157,8 +166,8 @@ def test_losses_hand_computed_and_differentiable():
 def make_trainer(scene, run_dir, **kw):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        cfg = TrainConfig(epochs=2, lr=1e-3, val_views=2, checkpoint_every=1000,
-                          schedule="constant", warmup_steps=0, **kw)
+        cfg = TrainConfig(**{**dict(epochs=2, lr=1e-3, val_views=2, checkpoint_every=1000, schedule="constant",
+                                    warmup_steps=0), **kw})
         return Trainer(cfg, [scene], run_dir, model_config=TINY)
 
 
@@ -185,13 +194,23 @@ def test_resume_takes_the_same_next_step(tiny_synth, tmp_path):
     assert next_b["loss"] == pytest.approx(next_a["loss"], rel=1e-5)
     for (k, va), vb in zip(a.model.state_dict().items(), b.model.state_dict().values()):
         torch.testing.assert_close(va, vb, rtol=1e-4, atol=1e-6, msg=k)
+    # a run of other settings (e.g. an older default recipe) is refused, naming each setting and its value
+    from stages.errors import InputError
+
+    with pytest.raises(InputError, match=r"settings: lr 0\.001 \(now 0\.0003\); use another -o"):
+        make_trainer(tiny_synth, tmp_path / "a", lr=3e-4).resume()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        c = Trainer(TrainConfig(epochs=2, lr=1e-3, val_views=2, checkpoint_every=1000, schedule="constant",
+                                warmup_steps=0), [tiny_synth], tmp_path / "a", model_config=TINY.with_(attn_pairs=2))
+    with pytest.raises(InputError, match=r"settings: model\.attn_pairs 1 \(now 2\);"):
+        c.resume()
 
 
 def test_fit_runs_an_epoch_with_validation_and_checkpoints(tiny_synth, tmp_path):
     import json
 
-    tr = make_trainer(tiny_synth, tmp_path / "run", batch_size=2)
-    tr.cfg.__class__  # frozen config; epochs=2
+    tr = make_trainer(tiny_synth, tmp_path / "run", batch_size=2)  # epochs=2
     res = tr.fit()
     assert res["stopped"] == "done" and tr.epoch == 2
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
@@ -352,8 +371,9 @@ def test_init_from_a_checkpoint_with_other_inference_settings(tiny_synth, tmp_pa
 
 
 def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
-    """`--init-from default` fine-tunes the shipped cross-scene model (the cpu preset's architecture); a path
-    that does not exist is bad input, not the shipped model."""
+    """`--init-from default` fine-tunes the shipped cross-scene model in its own architecture (the preset's may
+    differ: since H3 the cpu preset has one attention pair, the shipped model two); a --set that changes it is
+    refused; a path that does not exist is bad input, not the shipped model."""
     import json
 
     from typer.testing import CliRunner
@@ -361,6 +381,7 @@ def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
     from gsvisloc_cli.app import app
     from gsvisloc_cli.weights import shipped_model
     from stages.artifacts import sha256_file
+    from stages.nets.config import preset
 
     run = tmp_path / "run"
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(run), "--image-size", "160x120",
@@ -369,6 +390,15 @@ def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
     meta = json.loads((run / "last.json").read_text())
     assert meta["train"]["config"]["init_from"] == sha256_file(shipped_model("default"))
     assert meta["train"]["global_step"] == 1 and meta["model"]["name"] == "cpu"
+    assert meta["train"]["config"]["lr"] == 3e-4  # fine-tuning's rate, not the recipe's 1e-3
+    # the run has the shipped model's architecture, whatever the preset's is now, the preset's theta_c and the
+    # image size asked for
+    shipped = json.loads(shipped_model("default").with_suffix(".json").read_text())["model"]
+    assert meta["model"] == {**shipped, "threshold": preset("cpu").threshold, "image_width": 160, "image_height": 120}
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "c"), "--image-size",
+                                 "160x120", "--minutes", "0", "--init-from", "default", "--set",
+                                 f"attn_pairs={shipped['attn_pairs'] + 1}", "-q"])
+    assert r.exit_code == 2 and "differs from this run's (attn_pairs)" in r.output
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "b"), "--init-from",
                                  str(tmp_path / "nope.safetensors"), "-q"])
     assert r.exit_code == 2 and "not found" in r.output

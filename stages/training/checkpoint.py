@@ -51,9 +51,13 @@ def resume(tr, tag: str = "last") -> bool:
         return False
     meta = json.loads(path.with_suffix(".json").read_text())["train"]
     saved_model = ModelConfig.from_json(json.loads(path.with_suffix(".json").read_text())["model"])
-    if trajectory(TrainConfig.from_json(meta["config"])) != trajectory(tr.cfg) or saved_model != tr.mcfg:
-        raise InputError("the run folder was made with other training settings; use another -o or the same "
-                         "flags", tr.run_dir)
+    then, now = trajectory(TrainConfig.from_json(meta["config"])), trajectory(tr.cfg)
+    then.update({f"model.{k}": v for k, v in saved_model.to_json().items()})
+    now.update({f"model.{k}": v for k, v in tr.mcfg.to_json().items()})
+    diff = [f"{k} {then.get(k)} (now {now.get(k)})" for k in sorted(set(then) | set(now)) if then.get(k) != now.get(k)]
+    if diff:  # e.g. a run of an older default recipe: give its settings back (--lr, --set KEY=VALUE)
+        raise InputError("the run folder was made with other training settings: " + ", ".join(diff) +
+                         "; use another -o or the run's settings", tr.run_dir)
     model, _ = load_model(path, tr.device)
     tr.model.load_state_dict(model.state_dict())
     tensors = load_file(str(tr.run_dir / f"{tag}_optim.safetensors"))

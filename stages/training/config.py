@@ -8,15 +8,18 @@ from ..errors import InputError
 MODES = ("single", "multi", "cross")
 
 # The training recipe of each preset (issue 13, EXPERIMENTS.md). ``cpu`` is the recipe chosen from the runs there, for
-# 2 CPU cores: batch 4 at the preset's 320 x 240, Adam 3e-4 with warm-up and cosine decay over the run's
-# --minutes (or epochs), soft neighbour targets (geometric augmentation and dustbin negatives exist; neither was
-# shown to pay within 30 minutes, dustbins measurably slowed learning: EXPERIMENTS.md); a run is meant to be
-# bounded by --minutes. ``paper`` is the paper's GPU setting (section 4): batch 1, Adam 1e-4, constant, 100
-# epochs, colour jitter only.
+# 2 CPU cores: batch 4 at the preset's 320 x 240, Adam 1e-3 (3e-4 learnt much less in 30 minutes) with warm-up and
+# cosine decay over the run's --minutes (or epochs), soft neighbour targets (geometric augmentation and dustbin
+# negatives exist; neither was shown to pay within 30 minutes, dustbins measurably slowed learning:
+# EXPERIMENTS.md); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4):
+# batch 1, Adam 1e-4, constant, 100 epochs, colour jitter only.
 RECIPES = {
-    "cpu": dict(epochs=1000, lr=3e-4, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0),
+    "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0),
     "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0),
 }
+# The learning rate of a run that starts from trained weights (``--init-from``) unless --lr is given: fine-tuning
+# the shipped model at the cpu recipe's 1e-3 did worse than at 3e-4 on both rooms measured (EXPERIMENTS.md)
+FINETUNE_LR = {"cpu": 3e-4, "paper": 1e-4}
 
 # What a checkpoint written before a field existed was trained with (from_json fills these in, so that an old
 # run's trajectory and a resumed old run stay what they were).
@@ -87,11 +90,15 @@ class TrainConfig:
 
     @classmethod
     def for_preset(cls, preset: str = "cpu", **overrides) -> "TrainConfig":
-        """The preset's recipe (RECIPES), with the given settings (None: the recipe's) on top."""
+        """The preset's recipe (RECIPES), with the given settings (None: the recipe's) on top; a run with
+        ``init_from`` takes FINETUNE_LR unless an lr is given."""
         if preset not in RECIPES:
             raise InputError(f"--preset {preset!r}: expected one of {', '.join(RECIPES)}")
         given = {k: v for k, v in overrides.items() if v is not None}
-        return cls(preset=preset, **{**RECIPES[preset], **given})
+        recipe = dict(RECIPES[preset])
+        if given.get("init_from"):
+            recipe["lr"] = FINETUNE_LR[preset]
+        return cls(preset=preset, **{**recipe, **given})
 
     def to_json(self) -> dict:
         return asdict(self)
