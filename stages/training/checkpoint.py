@@ -39,6 +39,11 @@ def _same_architecture(saved, mcfg) -> bool:
     return saved.with_(**keep) == mcfg
 
 
+def _differing(then: dict, now: dict) -> list[str]:
+    """Keys whose values differ between two settings dicts (either may lack a key), sorted."""
+    return [k for k in sorted(set(then) | set(now)) if then.get(k) != now.get(k)]
+
+
 def resume(tr, tag: str = "last") -> bool:
     import torch
     from safetensors.torch import load_file
@@ -49,12 +54,13 @@ def resume(tr, tag: str = "last") -> bool:
     path = tr.run_dir / f"{tag}.safetensors"
     if not path.is_file():
         return False
-    meta = json.loads(path.with_suffix(".json").read_text())["train"]
-    saved_model = ModelConfig.from_json(json.loads(path.with_suffix(".json").read_text())["model"])
+    saved = json.loads(path.with_suffix(".json").read_text())
+    meta = saved["train"]
+    saved_model = ModelConfig.from_json(saved["model"])
     then, now = trajectory(TrainConfig.from_json(meta["config"])), trajectory(tr.cfg)
     then.update({f"model.{k}": v for k, v in saved_model.to_json().items()})
     now.update({f"model.{k}": v for k, v in tr.mcfg.to_json().items()})
-    diff = [f"{k} {then.get(k)} (now {now.get(k)})" for k in sorted(set(then) | set(now)) if then.get(k) != now.get(k)]
+    diff = [f"{k} {then.get(k)} (now {now.get(k)})" for k in _differing(then, now)]
     if diff:  # e.g. a run of an older default recipe: give its settings back (--lr, --set KEY=VALUE)
         raise InputError("the run folder was made with other training settings: " + ", ".join(diff) +
                          "; use another -o or the run's settings", tr.run_dir)
@@ -83,7 +89,7 @@ def init_weights(tr, path: Path) -> None:
     saved = ModelConfig.from_json(read_model_json(path))
     if not _same_architecture(saved, tr.mcfg):
         keep = {k: getattr(tr.mcfg, k) for k in INFERENCE_ONLY}
-        diff = sorted(k for k, v in saved.with_(**keep).to_json().items() if tr.mcfg.to_json().get(k) != v)
+        diff = _differing(saved.with_(**keep).to_json(), tr.mcfg.to_json())
         raise InputError(f"--init-from: the checkpoint's model differs from this run's ({', '.join(diff)})", path)
     digest = sha256_file(checkpoint_paths(path)[0])
     if tr.cfg.init_from != digest:
