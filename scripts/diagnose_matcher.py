@@ -8,6 +8,8 @@ For each test view (evenly spaced, at most --views), with the ground-truth pose 
   the error of the plain cell centre, and the median heatmap variance (per axis; a uniform 8 px cell is 5.3);
 - coarse level: of the mutual nearest neighbours at theta = 0 and at the model's theta_c, the share in the exact
   cell and within one cell, their median confidence for correct (exact cell) and wrong (> 1 cell off) matches;
+  and where the fine level then puts them: the share within 2 and 4 network px of the truth, the median error
+  of those in the exact cell and of those one cell off (can the fine window reach a neighbour's point?);
 - PnP on the network's matches at the model's theta_c with a few thresholds (network pixels x resize factor):
   median cm / deg and recall at 5 cm / 5 deg; with ``--topk K,...`` also PnP on each point's best cell, the K
   most confident (instead of mutual nearest neighbours).
@@ -33,6 +35,8 @@ def run() -> None:
     p.add_argument("--threshold", type=float, default=None, help="theta_c (default: the model's)")
     p.add_argument("--pnp-net-px", default="4,6,8,12", help="PnP thresholds to try, network pixels")
     p.add_argument("--topk", default="", help="also PnP on each point's best cell, top K by confidence (e.g. 300,1000)")
+    p.add_argument("--readout", choices=("mean", "peak"), default="mean",
+                   help="fine read-out: the heatmap's expectation, or the expectation over the 3 x 3 around its peak")
     p.add_argument("--json", type=Path)
     a = p.parse_args()
 
@@ -51,6 +55,8 @@ def run() -> None:
 
     net, _ = load_model(a.model, "cpu")
     net.eval()
+    if net.fine is not None:
+        net.fine.readout = a.readout
     cfg = net.cfg
     th_model = cfg.threshold if a.threshold is None else a.threshold
     W, H = cfg.image_width, cfg.image_height
@@ -95,8 +101,18 @@ def run() -> None:
                 t = true_cell[j]
                 dist = np.where(t >= 0, np.maximum(abs(i % wc - t % wc), abs(i // wc - t // wc)), 99)
                 c = conf[0, i, j].numpy()
+                # where the fine level puts each match, against the point's true position (what PnP sees)
+                mxy, _ = net.locate(fine, pts[b, torch.as_tensor(j)], b, torch.as_tensor(i), wcc,
+                                    None if anchor is None else anchor[torch.as_tensor(j)])
+                true_xy = np.full((len(q_np), 2), np.nan)
+                true_xy[gt.j_ids] = gt.xy
+                err = np.linalg.norm(mxy.numpy() - true_xy[j], axis=1)  # nan for points not visible
+                med_at = lambda m: float(np.median(err[m])) if m.any() else None  # noqa: E731
                 r[name] = {"matches": int(len(i)), "exact": float(np.mean(dist == 0)) if len(i) else 0.0,
                            "within1": float(np.mean(dist <= 1)) if len(i) else 0.0,
+                           "within2px": float(np.mean(err <= 2)) if len(i) else 0.0,
+                           "within4px": float(np.mean(err <= 4)) if len(i) else 0.0,
+                           "err_exact_px": med_at(dist == 0), "err_off1_px": med_at(dist == 1),
                            "conf_exact": float(np.median(c[dist == 0])) if (dist == 0).any() else None,
                            "conf_wrong": float(np.median(c[dist > 1])) if (dist > 1).any() else None}
             # PnP at the model's threshold
@@ -128,8 +144,9 @@ def run() -> None:
                "fine_err_px": med("fine_err_px"), "centre_err_px": med("centre_err_px"),
                "fine_var_px2": med("fine_var_px2")}
     for name in ("th0", "model"):
-        summary[name] = {k: float(np.mean([r[name][k] for r in rows])) for k in ("matches", "exact", "within1")}
-        for k in ("conf_exact", "conf_wrong"):
+        summary[name] = {k: float(np.mean([r[name][k] for r in rows]))
+                         for k in ("matches", "exact", "within1", "within2px", "within4px")}
+        for k in ("conf_exact", "conf_wrong", "err_exact_px", "err_off1_px"):
             vals = [r[name][k] for r in rows if r[name][k] is not None]
             summary[name][k] = float(np.median(vals)) if vals else None
     summary["pnp"] = {}

@@ -8,7 +8,7 @@ import torch
 
 from conftest import TINY
 from stages.data.gt import gt_matches
-from stages.nets.losses import coarse_loss, fine_loss
+from stages.nets.losses import coarse_loss, fine_heatmap_loss, fine_loss
 from stages.train import TrainConfig, Trainer
 
 
@@ -118,6 +118,9 @@ def test_fine_tuning_takes_its_own_learning_rate_unless_one_is_given():
     assert TrainConfig.for_preset("cpu", init_from="ab" * 32).lr == FINETUNE_LR["cpu"] == 3e-4
     assert TrainConfig.for_preset("cpu", init_from="ab" * 32, lr=2e-3).lr == 2e-3
     assert TrainConfig.for_preset("paper", init_from="ab" * 32).lr == 1e-4
+    # the fine loss: the heatmap cross-entropy for the cpu recipe, LoFTR's (the paper's) for the paper preset
+    assert TrainConfig.for_preset("cpu").fine_target == "ce" and TrainConfig.for_preset("paper").fine_target == "l2"
+    assert TrainConfig.from_json({"lr": 1e-3}).fine_target == "l2"  # a run from before the setting existed
 
 
 def test_augmentation_moves_image_and_targets_together():
@@ -162,6 +165,49 @@ def test_losses_hand_computed_and_differentiable():
     assert xy.grad is not None and torch.isfinite(xy.grad).all()
 
 
+def test_near_peak_read_out_ignores_mass_away_from_the_maximum():
+    from stages.nets.matching import near_peak, window_coords
+
+    w = 4
+    heat = torch.zeros(1, w * w)
+    heat[0, 0], heat[0, 1], heat[0, 15] = 0.4, 0.2, 0.4 - 1e-3  # two modes: (0, 0)+(1, 0) and the far corner
+    heat[0, 5] = 1e-3
+    h = near_peak(heat, w)
+    assert h.sum().item() == pytest.approx(1.0) and h[0, 15] == 0 and h[0, 5] > 0
+    xy = h @ window_coords(w)
+    expected = (0.4 * torch.tensor([1.0, 1.0]) + 0.2 * torch.tensor([3.0, 1.0]) + 1e-3 * torch.tensor([3.0, 3.0])) / 0.601
+    assert torch.allclose(xy[0], expected, atol=1e-5)
+    assert (heat @ window_coords(w))[0, 0] > 3.0  # the plain expectation lies between the modes
+
+
+def test_fine_heatmap_loss_hand_computed_and_its_optimum_is_the_target():
+    from stages.nets.matching import window_coords
+
+    w = 4
+    origin = torch.tensor([[0.0, 0.0]])
+    target = torch.tensor([[4.0, 3.0]])  # fine pixels (1.5, 1): half on pixel 5, half on pixel 6
+    flat = torch.zeros(1, w * w)
+    assert fine_heatmap_loss(flat, origin, target, w).item() == pytest.approx(np.log(16))
+    peaked = flat.clone()
+    peaked[0, [5, 6]] = 50.0
+    assert fine_heatmap_loss(peaked, origin, target, w).item() == pytest.approx(np.log(2), abs=1e-6)
+    wrong = flat.clone()
+    wrong[0, 0] = 50.0
+    assert fine_heatmap_loss(wrong, origin, target, w).item() > 40
+    # the loss's minimum is a heatmap whose expected position (the fine level's read-out) is the target
+    origin = torch.tensor([[8.0, -4.0], [0.0, 0.0]])
+    target = torch.tensor([[11.3, 2.9], [1.0, 7.0]])  # the second: exactly the centres of fine pixels (0, 3)
+    logits = torch.zeros(2, w * w, requires_grad=True)
+    opt = torch.optim.Adam([logits], lr=0.1)
+    for _ in range(500):
+        opt.zero_grad()
+        fine_heatmap_loss(logits, origin, target, w).backward()
+        opt.step()
+    xy = origin + torch.softmax(logits, -1) @ window_coords(w)
+    assert torch.allclose(xy, target, atol=0.05)
+    assert fine_heatmap_loss(flat[:0], origin[:0], target[:0], w).item() == 0
+
+
 # constant learning rate, no warm-up: learning is visible within a few steps
 def make_trainer(scene, run_dir, **kw):
     with warnings.catch_warnings():
@@ -179,6 +225,24 @@ def test_a_few_steps_lower_the_loss(tiny_synth, tmp_path):
         tr.train_step(0, 0)
     after = tr.train_step(0, 0, update=False)
     assert after["loss_c"] < 0.9 * before["loss_c"]
+
+
+def test_heatmap_fine_loss_trains_and_jittered_windows_are_neighbours(tiny_synth, tmp_path):
+    tr = make_trainer(tiny_synth, tmp_path / "run", colour_jitter=0.0, fine_target="ce", fine_jitter=1.0)
+    before = tr.train_step(0, 0, update=False)
+    for _ in range(12):
+        tr.train_step(0, 0)
+    after = tr.train_step(0, 0, update=False)
+    assert np.isfinite(before["loss_f"]) and after["loss_f"] < 0.95 * before["loss_f"]
+    wc, hc = tr.net_wh[0] // 8, tr.net_wh[1] // 8
+    cells = np.arange(wc * hc)
+    moved = tr._fine_cells(cells, np.random.default_rng(0))
+    d = np.maximum(np.abs(moved % wc - cells % wc), np.abs(moved // wc - cells // wc))
+    assert moved.min() >= 0 and moved.max() < wc * hc and d.max() == 1
+    inner = (cells % wc > 0) & (cells % wc < wc - 1) & (cells // wc > 0) & (cells // wc < hc - 1)
+    assert (d[inner] == 1).all()  # every window moved (at the border, a move off the grid is clipped back)
+    off = make_trainer(tiny_synth, tmp_path / "off")
+    np.testing.assert_array_equal(off._fine_cells(cells, np.random.default_rng(0)), cells)
 
 
 def test_resume_takes_the_same_next_step(tiny_synth, tmp_path):

@@ -24,6 +24,29 @@ def fine_loss(xy_M2: torch.Tensor, var_M: torch.Tensor, target_M2: torch.Tensor)
     return (w * torch.linalg.norm(xy_M2 - target_M2, dim=-1)).mean()
 
 
+def fine_heatmap_loss(logits_MK: torch.Tensor, origin_M2: torch.Tensor, target_M2: torch.Tensor,
+                      window: int) -> torch.Tensor:
+    """Cross-entropy of each fine heatmap (M, w*w logits over the window's fine pixels, row-major) with the
+    bilinear split of its target over the four fine-pixel centres around it: the target distribution's
+    expectation is the target itself, so a heatmap that learns it puts its expected position there.
+    ``origin_M2``: the windows' first fine pixel's corner (centres at origin + 2k + 1, image pixels); targets
+    outside the window's centres are clamped to its border."""
+    if len(logits_MK) == 0:
+        return logits_MK.sum() * 0.0
+    u = ((target_M2 - origin_M2 - 1.0) / 2.0).clamp(0.0, window - 1.0)  # (M, 2) in fine pixels, x then y
+    lo = u.floor().clamp(max=window - 2)
+    f = u - lo  # (M, 2) in [0, 1]
+    lo = lo.long()
+    logp = torch.log_softmax(logits_MK, -1)
+    loss = logits_MK.new_zeros(len(logits_MK))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            w = (f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+            k = (lo[:, 1] + dy) * window + lo[:, 0] + dx
+            loss = loss - w * logp.gather(1, k[:, None])[:, 0]
+    return loss.mean()
+
+
 def neighbour_targets(xy_G2: torch.Tensor, i_G: torch.Tensor, coarse_wh: tuple[int, int], sigma: float,
                       stride: int = 8) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The soft coarse target of each ground-truth pair: its cell and the 8 around it (inside the grid), each

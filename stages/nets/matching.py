@@ -91,6 +91,18 @@ def window_coords(window: int, device=None) -> torch.Tensor:
     return torch.stack([xx.reshape(-1), yy.reshape(-1)], -1)
 
 
+def near_peak(heat_MK: torch.Tensor, window: int) -> torch.Tensor:
+    """The heatmaps (M, w*w, rows y) kept on the 3 x 3 fine pixels around each one's maximum and renormalised:
+    their expectation is a local one, not pulled towards the window's centre by mass elsewhere (a diagnostic
+    read-out, ``FineMatching.readout = "peak"``; scripts/diagnose_matcher.py --readout peak)."""
+    k = heat_MK.argmax(-1)
+    g = torch.arange(window, device=heat_MK.device)
+    near = ((g[None, :] - (k % window)[:, None]).abs() <= 1)[:, None, :] & \
+        ((g[None, :] - (k // window)[:, None]).abs() <= 1)[:, :, None]  # (M, w rows y, w)
+    heat = heat_MK * near.reshape(len(k), -1)
+    return heat / heat.sum(-1, keepdim=True)
+
+
 class FineMatching(nn.Module):
     """Per coarse match: self-attention over the w x w fine window, heatmap of dot products with the
     linearly mapped 3D feature (plus, with ``anchor_dim``, the anchor Gaussian's own feature), expected location
@@ -100,6 +112,7 @@ class FineMatching(nn.Module):
                  anchor_dim: int = 0):
         super().__init__()
         self.window, self.origin = window, origin
+        self.readout = "mean"  # mean: the heatmap's expectation | peak: the expectation near its maximum
         self.attn = AttentionLayer(fine_dim, heads, "full")
         self.proj3d = nn.Linear(coarse_dim, fine_dim)
         self.proj_anchor = nn.Linear(anchor_dim, fine_dim) if anchor_dim else None
@@ -123,9 +136,18 @@ class FineMatching(nn.Module):
                 i_ids: torch.Tensor, coarse_w: int, anchor_MA: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> expected (M, 2) xy and per-axis variance (M, 2) in network-image pixels."""
+        xy, var, _, _ = self.heatmap(fine_BCHW, pts_feat_MC, b_ids, i_ids, coarse_w, anchor_MA)
+        return xy, var
+
+    def heatmap(self, fine_BCHW: torch.Tensor, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,
+                i_ids: torch.Tensor, coarse_w: int, anchor_MA: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> expected xy (M, 2), per-axis variance (M, 2), the heatmap's logits (M, w*w) and each window's
+        origin (M, 2: image pixels of its first fine pixel's corner; fine pixel k of a row has its centre at
+        origin + 2k + 1), for a loss on the heatmap itself (:func:`..losses.fine_heatmap_loss`)."""
         if len(b_ids) == 0:
             z = fine_BCHW.new_zeros((0, 2))
-            return z, z
+            return z, z, fine_BCHW.new_zeros((0, self.window ** 2)), z
         win = self.windows(fine_BCHW, b_ids, i_ids)  # (M, C, w*w)
         win = win.transpose(1, 2)  # (M, w*w, C)
         win = self.attn(win, win)
@@ -134,8 +156,10 @@ class FineMatching(nn.Module):
             f3d = f3d + self.proj_anchor(anchor_MA)
         logits = torch.einsum("mkc,mc->mk", win, f3d) / win.shape[-1] ** 0.5  # (M, w*w)
         heat = F.softmax(logits, -1)
+        if self.readout == "peak":
+            heat = near_peak(heat, self.window)
         offs = window_coords(self.window, fine_BCHW.device)  # (w*w, 2)
         origin = torch.stack([i_ids % coarse_w, i_ids // coarse_w], -1).float() * 8 - 2 * self._pads()[0]  # (M, 2)
         rel = heat @ offs  # (M, 2)
         var = (heat[:, :, None] * (offs[None] - rel[:, None]) ** 2).sum(1)  # (M, 2)
-        return origin + rel, var
+        return origin + rel, var, logits, origin

@@ -205,8 +205,8 @@ class GSVisLoc(nn.Module):
         out = dict(log_conf=lc) if isinstance(lc, torch.Tensor) else \
             dict(log_conf=lc[0], log_bin_pts=lc[1], log_bin_cells=lc[2])
         if fine_b is not None and len(fine_b) and self.fine is not None:
-            out["xy"], out["var"] = self.fine(fine, pts[fine_b, fine_j], fine_b, fine_i, wc,
-                                              None if anchor_SA is None else anchor_SA[fine_j])
+            out["xy"], out["var"], out["fine_logits"], out["fine_origin"] = self.fine.heatmap(
+                fine, pts[fine_b, fine_j], fine_b, fine_i, wc, None if anchor_SA is None else anchor_SA[fine_j])
         return out
 
     def locate(self, fine_BCHW: torch.Tensor | None, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,

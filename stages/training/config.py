@@ -9,13 +9,15 @@ MODES = ("single", "multi", "cross")
 
 # The training recipe of each preset (issue 13, EXPERIMENTS.md). ``cpu`` is the recipe chosen from the runs there, for
 # 2 CPU cores: batch 4 at the preset's 320 x 240, Adam 1e-3 (3e-4 learnt much less in 30 minutes) with warm-up and
-# cosine decay over the run's --minutes (or epochs), soft neighbour targets (geometric augmentation and dustbin
+# cosine decay over the run's --minutes (or epochs), soft neighbour targets, the fine level trained by a cross-entropy
+# on its heatmap (F1: PnP ahead of LoFTR's loss on the same views; geometric augmentation and dustbin
 # negatives exist; neither was shown to pay within 30 minutes, dustbins measurably slowed learning:
 # EXPERIMENTS.md); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4):
-# batch 1, Adam 1e-4, constant, 100 epochs, colour jitter only.
+# batch 1, Adam 1e-4, constant, 100 epochs, colour jitter only, LoFTR's fine loss.
 RECIPES = {
-    "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0),
-    "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0),
+    "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0, fine_target="ce"),
+    "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0,
+                  fine_target="l2"),
 }
 # The learning rate of a run that starts from trained weights (``--init-from``) unless --lr is given: fine-tuning
 # the shipped model at the cpu recipe's 1e-3 did worse than at 3e-4 on both rooms measured (EXPERIMENTS.md)
@@ -24,7 +26,8 @@ FINETUNE_LR = {"cpu": 3e-4, "paper": 1e-4}
 # What a checkpoint written before a field existed was trained with (from_json fills these in, so that an old
 # run's trajectory and a resumed old run stay what they were).
 LEGACY = dict(schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
-              negatives=0.0, minutes=None, frame_aug=0.0, amp=None)
+              negatives=0.0, minutes=None, frame_aug=0.0, amp=None, fine_target="l2",
+              fine_jitter=0.0)
 
 
 @dataclass(frozen=True)
@@ -53,6 +56,9 @@ class TrainConfig:
     coarse_target: str = "soft"  # exact: -log S at the point's cell (the paper) | soft: cross-entropy with a
     #                              Gaussian target over the 3 x 3 cells around it (neighbours are not strangers)
     soft_sigma: float = 4.0      # its standard deviation, network pixels (half a coarse cell)
+    fine_target: str = "l2"      # l2: LoFTR's ||x - x_gt|| / sigma^2 on the expected position (the paper) | ce:
+    #                              cross-entropy of the heatmap with the target's bilinear split over fine pixels
+    fine_jitter: float = 0.0     # probability that a fine training window is a neighbour of the point's cell
     negatives: float = 1.0       # weight of the dustbin terms (points not seen, cells showing none; dustbin models)
     schedule: str = "cosine"     # constant | cosine (to final_lr x lr at the end of --minutes, or of the epochs)
     warmup_steps: int = 20       # linear warm-up from lr / warmup_steps
@@ -77,6 +83,10 @@ class TrainConfig:
             raise InputError(f"--scene-encoder {self.scene_encoder!r}: expected kpconv or linear")
         if self.coarse_target not in ("exact", "soft"):
             raise InputError(f"coarse_target {self.coarse_target!r}: expected exact or soft")
+        if self.fine_target not in ("l2", "ce"):
+            raise InputError(f"fine_target {self.fine_target!r}: expected l2 or ce")
+        if not 0.0 <= self.fine_jitter <= 1.0:
+            raise InputError(f"fine_jitter {self.fine_jitter} must be in [0, 1]")
         if self.schedule not in ("constant", "cosine"):
             raise InputError(f"--schedule {self.schedule!r}: expected constant or cosine")
         if not 0.0 <= self.frame_aug <= 1.0 or self.frame_scale < 0:

@@ -182,13 +182,27 @@ class Trainer:
             return contextlib.nullcontext()
         return torch.autocast(device_type=str(self.device).split(":")[0], dtype=torch.bfloat16)
 
+    def _fine_cells(self, cells: np.ndarray, rng) -> np.ndarray:
+        """The coarse cells whose fine windows train the fine level: each ground-truth cell, or with probability
+        ``fine_jitter`` one of its 8 neighbours (inside the grid), as a coarse match one cell off gives it at
+        test time; the target stays the point's true position."""
+        p = self.cfg.fine_jitter
+        if p <= 0 or len(cells) == 0:
+            return cells
+        wc, hc = self.net_wh[0] // 8, self.net_wh[1] // 8
+        offs = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dx or dy])
+        d = offs[rng.integers(0, 8, len(cells))] * (rng.random(len(cells)) < p)[:, None]
+        cx = np.clip(cells % wc + d[:, 0], 0, wc - 1)
+        cy = np.clip(cells // wc + d[:, 1], 0, hc - 1)
+        return cy * wc + cx
+
     def train_step(self, epoch: int, k: int, update: bool = True) -> dict:
         """Step k of epoch: one scene encoding, ``batch_size`` views; returns the logged numbers.
         ``update=False`` only evaluates the loss of that step (same inputs, no optimizer step)."""
         import torch
 
         from ..data.gt import gt_matches
-        from ..nets.losses import coarse_loss, dustbin_loss, fine_loss, soft_coarse_loss
+        from ..nets.losses import coarse_loss, dustbin_loss, fine_heatmap_loss, fine_loss, soft_coarse_loss
 
         self._train_mode()
         cfg, mcfg = self.cfg, self.mcfg
@@ -205,7 +219,7 @@ class Trainer:
             Q, F, anchor = self.model.encode_scene(scene_in)
         q_np = Q.detach().cpu().numpy()
         voxel = scene_in.pyramid.voxels[-1]
-        imgs, gb, gi, gj, gxy, fsel = [], [], [], [], [], []
+        imgs, gb, gi, gj, gxy, fsel, fcell = [], [], [], [], [], [], []
         train_fine = cfg.fine and mcfg.fine_level
         for b, (_, vi) in enumerate(picks):
             view = s.data.train[vi]
@@ -216,16 +230,18 @@ class Trainer:
                             cfg.abs_tol_voxels * voxel, net_from_img=A)
             sel = rng.permutation(len(gt.i_ids))[: cfg.max_fine] if train_fine else np.zeros(0, int)
             fsel.append(sel + sum(len(x) for x in gi))
+            fcell.append(self._fine_cells(gt.i_ids[sel], rng))
             gb.append(np.full(len(gt.i_ids), b))
             gi.append(gt.i_ids)
             gj.append(gt.j_ids)
             gxy.append(gt.xy)
         T = lambda parts: torch.as_tensor(np.concatenate(parts), device=self.device)  # noqa: E731
         gb, gi, gj, gxy, fsel = T(gb).long(), T(gi).long(), T(gj).long(), T(gxy).float(), T(fsel).long()
+        fcell = T(fcell).long()
         centre = torch.as_tensor(scene_in.centre_3, device=self.device)
         with self._autocast():
             out = self.model.forward_train(torch.stack(imgs).to(self.device), Q, F, centre, scene_in.extent,
-                                           gb[fsel], gi[fsel], gj[fsel], anchor)
+                                           gb[fsel], fcell, gj[fsel], anchor)
         out = {k: v.float() for k, v in out.items()}  # the losses in float32
         coarse_wh = (self.net_wh[0] // 8, self.net_wh[1] // 8)
         if cfg.coarse_target == "soft":
@@ -235,7 +251,12 @@ class Trainer:
         ln = lc * 0.0
         if "log_bin_pts" in out and cfg.negatives > 0:
             ln = cfg.negatives * dustbin_loss(out["log_bin_pts"], out["log_bin_cells"], gb, gi, gj)
-        lf = fine_loss(out["xy"], out["var"], gxy[fsel]) if "xy" in out else lc * 0.0
+        if "xy" not in out:
+            lf = lc * 0.0
+        elif cfg.fine_target == "ce":
+            lf = fine_heatmap_loss(out["fine_logits"], out["fine_origin"], gxy[fsel], mcfg.window)
+        else:
+            lf = fine_loss(out["xy"], out["var"], gxy[fsel])
         loss = lc + ln + lf
         lr = self._set_lr()
         self.opt.zero_grad(set_to_none=True)
