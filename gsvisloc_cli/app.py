@@ -112,6 +112,25 @@ def _show_warning(quiet: bool):
     return show
 
 
+def _interrupt_in(e: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C / SIGTERM behind an exception, if any: a signal that lands inside compiled code (a numba
+    kernel of the rasterizer) comes out as ``SystemError: ... returned a result with an exception set``,
+    with the KeyboardInterrupt as its cause."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def _stop(command: str, e: KeyboardInterrupt) -> None:
+    what = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+    _fail(command, f"{what}: finished queries are kept; rerun the same command to continue",
+          143 if isinstance(e, Terminated) else 130)
+
+
 def guarded(command: str):
     """Turn InputError into exit 2 with one line, anything else into exit 1 (traceback with --debug);
     Ctrl-C and SIGTERM into a clean stop (130, 143) that keeps finished work."""
@@ -131,10 +150,10 @@ def guarded(command: str):
             except InputError as e:
                 _fail(command, str(e).splitlines()[0] if str(e) else type(e).__name__, 2)
             except KeyboardInterrupt as e:
-                what = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
-                _fail(command, f"{what}: finished queries are kept; rerun the same command to continue",
-                      143 if isinstance(e, Terminated) else 130)
+                _stop(command, e)
             except Exception as e:  # noqa: BLE001 - the CLI boundary
+                if _interrupt_in(e) is not None:
+                    _stop(command, _interrupt_in(e))
                 if kwargs.get("debug"):
                     raise
                 _fail(command, f"internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", 1)

@@ -439,6 +439,30 @@ def test_warnings_are_single_lines(tmp_path):
     assert buf.getvalue() == ""
 
 
+@pytest.mark.parametrize("inner,code", [(KeyboardInterrupt, 130), ("terminated", 143), (ZeroDivisionError, 1)])
+def test_a_signal_inside_compiled_code_still_stops_cleanly(inner, code):
+    # Ctrl-C inside a numba kernel surfaces as a SystemError whose cause is the KeyboardInterrupt (seen in CI)
+    import contextlib
+    import io
+
+    import typer
+
+    from gsvisloc_cli.app import Terminated, guarded
+
+    @guarded("x")
+    def cmd():
+        try:
+            raise Terminated() if inner == "terminated" else inner()
+        except BaseException as e:
+            raise SystemError("CPUDispatcher(<function bin_tiles>) returned a result with an exception set") from e
+
+    buf = io.StringIO()
+    with contextlib.redirect_stderr(buf), pytest.raises(typer.Exit) as ex:
+        cmd()
+    assert ex.value.exit_code == code
+    assert ("finished queries are kept" in buf.getvalue()) == (code != 1)
+
+
 def test_batch_writer_keeps_pending_queries_on_ctrl_c(tmp_path):
     from stages.artifacts import BatchWriter, open_h5, query_names
 
