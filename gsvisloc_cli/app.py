@@ -152,8 +152,9 @@ def guarded(command: str):
             except KeyboardInterrupt as e:
                 _stop(command, e)
             except Exception as e:  # noqa: BLE001 - the CLI boundary
-                if _interrupt_in(e) is not None:
-                    _stop(command, _interrupt_in(e))
+                signal_stop = _interrupt_in(e)
+                if signal_stop is not None:
+                    _stop(command, signal_stop)
                 if kwargs.get("debug"):
                     raise
                 _fail(command, f"internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", 1)
