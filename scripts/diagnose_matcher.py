@@ -95,15 +95,17 @@ def run() -> None:
             # coarse level
             true_cell = np.full(len(q_np), -1)
             true_cell[gt.j_ids] = gt.i_ids
-            for name, th in (("th0", 0.0), ("model", th_model)):
+            located = {}  # threshold -> (b, i, j, xy): the matches and where the fine level puts them, once each
+            for th in {0.0, th_model}:
                 b, i, j = mutual_nearest(conf, th)
+                located[th] = (b, i, j, net.locate(fine, pts[b, j], b, i, wcc, None if anchor is None else anchor[j])[0])
+            for name, th in (("th0", 0.0), ("model", th_model)):
+                b, i, j, mxy = located[th]
                 i, j = i.numpy(), j.numpy()
                 t = true_cell[j]
                 dist = np.where(t >= 0, np.maximum(abs(i % wc - t % wc), abs(i // wc - t // wc)), 99)
                 c = conf[0, i, j].numpy()
                 # where the fine level puts each match, against the point's true position (what PnP sees)
-                mxy, _ = net.locate(fine, pts[b, torch.as_tensor(j)], b, torch.as_tensor(i), wcc,
-                                    None if anchor is None else anchor[torch.as_tensor(j)])
                 true_xy = np.full((len(q_np), 2), np.nan)
                 true_xy[gt.j_ids] = gt.xy
                 err = np.linalg.norm(mxy.numpy() - true_xy[j], axis=1)  # nan for points not visible
@@ -116,8 +118,7 @@ def run() -> None:
                            "conf_exact": float(np.median(c[dist == 0])) if (dist == 0).any() else None,
                            "conf_wrong": float(np.median(c[dist > 1])) if (dist > 1).any() else None}
             # PnP at the model's threshold
-            b, i, j = mutual_nearest(conf, th_model)
-            xy, _ = net.locate(fine, pts[b, j], b, i, wcc, None if anchor is None else anchor[j])
+            b, i, j, xy = located[th_model]
             sx, sy = v.camera.width / W, v.camera.height / H
             kp = xy.numpy() * [sx, sy]
             for px in net_px:
