@@ -25,6 +25,9 @@ def localize_cmd(
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (every stage's artifact, poses.txt)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations (0: PnP poses only)."),
     threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
+    fine_readout: Optional[str] = typer.Option(None, "--fine-readout", help="A fine match's position: mean (the "
+                                               "heatmap's expectation) or peak (near its maximum); default: the "
+                                               "model's."),
     image_size: Optional[str] = typer.Option(None, help="Network input WxH (default: the model's; e.g. 240x320 "
                                                         "for portrait queries to a 320x240 model)."),
     shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
@@ -52,7 +55,8 @@ def localize_cmd(
         model = resolve_model(model)
     w, h = parse_image_size(image_size)
     cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, image_width=w,
-                                  image_height=h, device=device, max_image_pixels=max_image_pixels)
+                                  image_height=h, device=device, max_image_pixels=max_image_pixels,
+                                  fine_readout=fine_readout)
     oracle_gt = None
     if oracle_matches:
         from stages import evaluate

@@ -57,6 +57,9 @@ def match_cmd(
     model: Optional[Path] = ModelOpt,
     output: Path = typer.Option(..., "--output", "-o", help="The matches.h5 to write (resumable)."),
     threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
+    fine_readout: Optional[str] = typer.Option(None, "--fine-readout", help="A fine match's position: mean (the "
+                                               "heatmap's expectation) or peak (near its maximum); default: the "
+                                               "model's."),
     image_size: Optional[str] = typer.Option(None, help="Network input WxH (default: the model's, e.g. 480x480)."),
     shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
     max_image_pixels: int = MaxPixelsOpt,
@@ -71,7 +74,7 @@ def match_cmd(
     qdict, folder = query_set(query, queries, images, camera, max_image_pixels, quiet)
     w, h = parse_image_size(image_size)
     cfg = match.MatchConfig(threshold=threshold, image_width=w, image_height=h, device=device,
-                            max_image_pixels=max_image_pixels)
+                            max_image_pixels=max_image_pixels, fine_readout=fine_readout)
     with progress_bar("matching queries", enabled=not quiet) as update:
         path = match.run(cfg, scene, qdict, folder, resolve_model(model), output, overwrite=overwrite,
                          shard=match.parse_shard(shard), progress=update)

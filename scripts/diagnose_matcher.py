@@ -35,8 +35,9 @@ def run() -> None:
     p.add_argument("--threshold", type=float, default=None, help="theta_c (default: the model's)")
     p.add_argument("--pnp-net-px", default="4,6,8,12", help="PnP thresholds to try, network pixels")
     p.add_argument("--topk", default="", help="also PnP on each point's best cell, top K by confidence (e.g. 300,1000)")
-    p.add_argument("--readout", choices=("mean", "peak"), default="mean",
-                   help="fine read-out: the heatmap's expectation, or the expectation over the 3 x 3 around its peak")
+    p.add_argument("--readout", choices=("mean", "peak"), default=None,
+                   help="fine read-out (default: the model's fine_readout): the heatmap's expectation, or the "
+                        "expectation over the 3 x 3 around its peak")
     p.add_argument("--json", type=Path)
     a = p.parse_args()
 
@@ -55,7 +56,7 @@ def run() -> None:
 
     net, _ = load_model(a.model, "cpu")
     net.eval()
-    if net.fine is not None:
+    if net.fine is not None and a.readout:
         net.fine.readout = a.readout
     cfg = net.cfg
     th_model = cfg.threshold if a.threshold is None else a.threshold

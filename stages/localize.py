@@ -27,6 +27,7 @@ class LocalizeConfig:
     image_height: int | None = None
     device: str = "auto"
     max_image_pixels: int = DEFAULT_MAX_PIXELS
+    fine_readout: str | None = None  # None: the model's
 
 
 def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path | None,
@@ -74,7 +75,8 @@ def _network_matches(cfg: LocalizeConfig, src: Path, queries: dict, images: str 
                                            out / "scene_feats.h5", overwrite=overwrite)
     p["matches"] = match.run(match.MatchConfig(threshold=cfg.threshold, image_width=cfg.image_width,
                                                image_height=cfg.image_height, device=cfg.device,
-                                               max_image_pixels=cfg.max_image_pixels), p["scene_features"],
+                                               max_image_pixels=cfg.max_image_pixels,
+                                               fine_readout=cfg.fine_readout), p["scene_features"],
                              queries, images, model, out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard,
                              progress=progress)
     return p

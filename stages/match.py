@@ -27,11 +27,18 @@ class MatchConfig:
     image_height: int | None = None
     device: str = "auto"
     max_image_pixels: int = DEFAULT_MAX_PIXELS  # larger query images are refused (0: no limit)
+    fine_readout: str | None = None     # mean | peak; None: the model's
+
+    def __post_init__(self):
+        if self.fine_readout not in (None, "mean", "peak"):
+            raise InputError(f"--fine-readout {self.fine_readout!r}: expected mean or peak")
 
     def to_json(self) -> dict:
         d = asdict(self)
         d.pop("device")
         d.pop("max_image_pixels")  # does not change the result
+        if d["fine_readout"] is None:
+            d.pop("fine_readout")  # the model's, which the recorded model config holds: artifacts stay as before
         return d
 
 
@@ -103,6 +110,8 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     output, images = Path(output), Path(images)
     device = resolve_device(config.device)
     net, model_id = load_model(model, device)
+    if config.fine_readout and net.fine is not None:
+        net.fine.readout = config.fine_readout
     feats_path = resolve_scene_features(scene, model, output.parent, output.stem, model_id, config.device)
     sf = load_features(feats_path)
     W = config.image_width or net.cfg.image_width

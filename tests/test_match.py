@@ -70,6 +70,27 @@ def test_match_single_query_cli(tmp_path, scene, model_path):
         assert f.attrs["scene_id"] == h5py.File(tmp_path / "m_scene.h5").attrs["scene_id"]
 
 
+
+def test_fine_readout_flag_moves_the_keypoints_not_the_matches(tmp_path, scene, model_path):
+    d, ply, _ = scene
+    base = ["match", "--scene", str(ply), "--query", str(d / "images" / "a.png"), "--camera",
+            "PINHOLE 320 240 260 260 160 120", "--model", str(model_path), "--threshold", "0", "-q"]
+    got = {}
+    for readout in ("mean", "peak"):
+        out = tmp_path / f"{readout}.h5"
+        r = runner.invoke(app, base + ["-o", str(out), "--fine-readout", readout])
+        assert r.exit_code == 0, r.output
+        with h5py.File(out) as f:
+            grp = f["a.png"]
+            got[readout] = grp["keypoints"][...], grp["points3D"][...]
+            assert json.loads(f.attrs["config"])["fine_readout"] == readout
+    (kp_m, X_m), (kp_p, X_p) = got["mean"], got["peak"]
+    assert len(kp_m) == len(kp_p) > 0 and np.array_equal(X_m, X_p)  # the same coarse matches
+    assert np.abs(kp_m - kp_p).max() > 0.1  # placed differently within their windows
+    assert np.abs(kp_m - kp_p).max() < 2 * 8 * 2  # but within the same window (8 px cells at 160 -> 320)
+    r = runner.invoke(app, base + ["-o", str(tmp_path / "bad.h5"), "--fine-readout", "max"])
+    assert r.exit_code == 2 and "mean or peak" in r.output
+
 def test_match_batch_resume_and_shard(tmp_path, scene, model_path):
     d, ply, _ = scene
     sh = prep_gs.run(prep_gs.PrepConfig(), ply, tmp_path / "s.h5")

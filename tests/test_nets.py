@@ -184,6 +184,33 @@ def test_fine_variance_is_per_axis():
     assert var[0].tolist() == pytest.approx([4.0, 0.0], abs=1e-3)
 
 
+
+def test_peak_read_out_follows_the_stronger_mode_and_training_reads_the_mean():
+    """fine_readout="peak": a heatmap with two modes puts the match on the stronger one, where the window's
+    expectation lies between them; training (heatmap(readout="mean")) still reads the expectation."""
+    fine = torch.zeros(1, 4, 8, 8)
+    fine[0, 0, 1, 0], fine[0, 0, 3, 4] = 8.0, 7.0  # fine pixels (0, 1) and (4, 3): centres (1, 3) and (9, 7)
+    args = (fine, torch.zeros(1, 8), torch.tensor([0]), torch.tensor([0]))
+    fm = _spike_window_module("corner", 5)
+    with torch.no_grad():
+        mean, _ = fm(*args, coarse_w=2)
+        fm.readout = "peak"
+        peak, var = fm(*args, coarse_w=2)
+        trained, _, _, _ = fm.heatmap(*args, coarse_w=2, readout="mean")
+    logits = torch.zeros(25)
+    logits[5 * 1 + 0], logits[5 * 3 + 4] = 8.0 / 2, 7.0 / 2  # feature . projection / sqrt(fine_dim = 4)
+    assert mean[0].tolist() == pytest.approx((torch.softmax(logits, 0) @ window_coords(5)).tolist(), abs=1e-4)
+    assert 2.0 < mean[0, 0].item() < 8.0  # between the modes
+    # on the stronger one: the 3 x 3 around fine pixel (0, 1), clipped to the window, is pixel centres x in {1, 3},
+    # y in {1, 3, 5}, with weight e^4 at the peak (1, 3) and 1 at the five others
+    e4 = np.exp(4.0)
+    assert peak[0].tolist() == pytest.approx([(e4 + 11) / (e4 + 5), 3.0], abs=1e-4)
+    torch.testing.assert_close(trained, mean)
+    cfg = ModelConfig(fine_readout="peak")
+    assert cfg.to_json()["fine_readout"] == "peak" and "fine_readout" not in ModelConfig().to_json()
+    with pytest.raises(ValueError, match="fine_readout"):
+        ModelConfig(fine_readout="max")
+
 def test_dustbin_dual_softmax_hand_computed():
     from stages.nets.matching import CoarseMatching
 
@@ -238,6 +265,25 @@ def test_attention_backends_agree_in_shape_and_linear_is_exact_formula():
     a, b = al(torch.randn(1, 15, 16), torch.randn(1, 9, 16))
     assert a.shape == (1, 15, 16) and b.shape == (1, 9, 16)
 
+
+
+def test_aligner_with_separate_weights_gives_the_scene_stream_its_own_layers():
+    torch.manual_seed(0)
+    shared, separate = Aligner(16, 2, 1, "linear"), Aligner(16, 2, 1, "linear", shared=False)
+    # shared: the state dict of the first design (old checkpoints load), no second set
+    assert shared.layers3d is None and not any("layers3d" in k for k in shared.state_dict())
+    separate.layers.load_state_dict(shared.layers.state_dict())
+    img, pts = torch.randn(1, 15, 16), torch.randn(1, 9, 16)
+    a0, b0 = shared(img, pts)
+    a1, b1 = separate(img, pts)
+    assert not torch.allclose(b0, b1)  # the scene stream went through other weights
+    separate.layers3d.load_state_dict(shared.layers.state_dict())
+    a2, b2 = separate(img, pts)  # the same weights in both sets: the shared design exactly
+    torch.testing.assert_close(a2, a0)
+    torch.testing.assert_close(b2, b0)
+    cfg = ModelConfig(attn_shared=False)
+    assert cfg.to_json()["attn_shared"] is False and "attn_shared" not in ModelConfig().to_json()
+    assert ModelConfig.from_json(cfg.to_json()) == cfg
 
 @pytest.mark.parametrize("name", ["cpu", "paper"])
 def test_block_shapes_for_presets(name):

@@ -81,16 +81,20 @@ class AttentionLayer(nn.Module):
 
 
 class Aligner(nn.Module):
-    """``pairs`` x (self, cross) layers over image tokens (B, L, C) and scene tokens (B, S, C)."""
+    """``pairs`` x (self, cross) layers over image tokens (B, L, C) and scene tokens (B, S, C). With
+    ``shared`` (the first design) both streams go through the same layers; otherwise the scene stream has its
+    own (``layers3d``), as the image and the point cloud are different things to describe."""
 
-    def __init__(self, dim: int, heads: int, pairs: int, backend: str):
+    def __init__(self, dim: int, heads: int, pairs: int, backend: str, shared: bool = True):
         super().__init__()
         self.layers = nn.ModuleList(AttentionLayer(dim, heads, backend) for _ in range(2 * pairs))
+        self.layers3d = None if shared else nn.ModuleList(AttentionLayer(dim, heads, backend)
+                                                           for _ in range(2 * pairs))
 
     def forward(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        for i, layer in enumerate(self.layers):
+        for i, (layer, layer3d) in enumerate(zip(self.layers, self.layers3d or self.layers)):
             if i % 2 == 0:  # self
-                img_BLC, pts_BSC = layer(img_BLC, img_BLC), layer(pts_BSC, pts_BSC)
+                img_BLC, pts_BSC = layer(img_BLC, img_BLC), layer3d(pts_BSC, pts_BSC)
             else:  # cross: both sides read the other's features from before this layer
-                img_BLC, pts_BSC = layer(img_BLC, pts_BSC), layer(pts_BSC, img_BLC)
+                img_BLC, pts_BSC = layer(img_BLC, pts_BSC), layer3d(pts_BSC, img_BLC)
         return img_BLC, pts_BSC

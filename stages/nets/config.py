@@ -5,7 +5,10 @@ import json
 from dataclasses import asdict, dataclass, fields, replace
 
 SCENE_ENCODERS = ("kpconv", "linear")
-ABLATION_DEFAULTS = {"scene_encoder": "kpconv", "align": True, "fine_level": True}  # the full model
+# left out of a model's JSON at these values (the full model, the first design), so that its JSON and the
+# artifacts' recorded config are what they were before the field existed
+ABLATION_DEFAULTS = {"scene_encoder": "kpconv", "align": True, "fine_level": True, "attn_shared": True,
+                     "fine_readout": "mean"}
 
 
 @dataclass(frozen=True)
@@ -29,10 +32,14 @@ class ModelConfig:
     attn_heads: int = 8
     attn_pairs: int = 4      # (self, cross) pairs
     attn_backend: str = "full"  # full (SDPA) | linear
+    attn_shared: bool = True    # one set of attention weights for the image and the scene stream (the first
+    #                             design) | False: each stream its own
     temperature: float = 0.1
     threshold: float = 0.3   # theta_c
     window: int = 5          # fine window w
     fine_heads: int = 4
+    fine_readout: str = "mean"  # a fine match's position: mean (the heatmap's expectation over the window, LoFTR) |
+    #                             peak (the expectation over the 3 x 3 fine pixels around its maximum); inference only
     # matcher design (issue 13). The defaults are the first design, so that checkpoints written before these
     # fields existed load as they were trained; both presets set the current design.
     anchor: str = "centroid"     # a scene point's 3D position: centroid (of its last-stage voxel) | gaussian
@@ -53,7 +60,7 @@ class ModelConfig:
         if self.attn_backend not in ("full", "linear"):
             raise ValueError(f"attn_backend {self.attn_backend!r}: expected 'full' or 'linear'")
         for k, ok in (("anchor", ("centroid", "gaussian")), ("fine_query", ("coarse", "anchor")),
-                      ("window_origin", ("corner", "centre"))):
+                      ("window_origin", ("corner", "centre")), ("fine_readout", ("mean", "peak"))):
             if getattr(self, k) not in ok:
                 raise ValueError(f"{k} {getattr(self, k)!r}: expected one of {', '.join(ok)}")
         if self.fine_query == "anchor" and self.anchor != "gaussian":
@@ -96,18 +103,18 @@ DESIGN = dict(anchor="gaussian", fine_query="anchor", window_origin="centre", pe
 PRESETS = {
     # the paper's numbers (section 4, implementation details)
     "paper": ModelConfig(**DESIGN),
-    # sized for a 2-core CPU: a smaller backbone (convformer_s18: 0.09 s vs 0.74 s for b36 at 480x480 here),
-    # half the widths, 40K instead of 100K Gaussians (20K were behind: the first KPConv stage, which the fine
-    # query reads, sees the scene at 4 instead of 3 cm; EXPERIMENTS.md, H-G) and a quarter of the scene tokens, 1 instead of 4
-    # (self, cross) pairs (2 were behind at equal wall time: EXPERIMENTS.md, H3), linear attention, queries at
-    # 320 x 240 (4:3 like most photos) instead of 480 x 480, an 8-wide fine window (centred: it reaches half of
-    # each neighbour cell; the paper's odd 5 cannot be), and theta_c = 0 (every mutual nearest neighbour goes to
-    # RANSAC: within 30 CPU-minutes the confidences of correct matches stay near 1e-3, so the paper's 0.3 would
-    # keep none; EXPERIMENTS.md)
-    "cpu": ModelConfig(name="cpu", backbone="convformer_s18", image_width=320, image_height=240, coarse_dim=256, fine_dim=64, num_gaussians=40_000,
+    # sized for a 2-core CPU: a smaller backbone (convformer_s18: 0.09 s vs 0.74 s for b36 at 480x480 here), half
+    # the widths, 80K instead of 100K Gaussians (20K and 40K were behind: the first KPConv stage, which the fine
+    # query reads, sees the scene finer; EXPERIMENTS.md, H-G and G80) and a quarter of the scene tokens, 1 instead
+    # of 4 (self, cross) pairs (2 were behind at equal wall time: EXPERIMENTS.md, H3), linear attention, queries at
+    # 320 x 240 (4:3 like most photos) instead of 480 x 480, an 8-wide fine window (centred: it reaches half of each
+    # neighbour cell; the paper's odd 5 cannot be), read out near the heatmap's peak (EXPERIMENTS.md), and theta_c =
+    # 0 (every mutual nearest neighbour goes to RANSAC: within 30 CPU-minutes the confidences of correct matches
+    # stay near 1e-3, so the paper's 0.3 would keep none; EXPERIMENTS.md)
+    "cpu": ModelConfig(name="cpu", backbone="convformer_s18", image_width=320, image_height=240, coarse_dim=256, fine_dim=64, num_gaussians=80_000,
                        kp_dims=(64, 128, 256), kp_groups=16, num_points=2048, max_neighbors=(24, 24, 24),
                        attn_heads=8, attn_pairs=1, attn_backend="linear", fine_heads=4, window=8, threshold=0.0,
-                       **DESIGN),
+                       fine_readout="peak", **DESIGN),
 }
 
 

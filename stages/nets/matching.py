@@ -93,8 +93,8 @@ def window_coords(window: int, device=None) -> torch.Tensor:
 
 def near_peak(heat_MK: torch.Tensor, window: int) -> torch.Tensor:
     """The heatmaps (M, w*w, rows y) kept on the 3 x 3 fine pixels around each one's maximum and renormalised:
-    their expectation is a local one, not pulled towards the window's centre by mass elsewhere (a diagnostic
-    read-out, ``FineMatching.readout = "peak"``; scripts/diagnose_matcher.py --readout peak)."""
+    their expectation is a local one, not pulled towards the window's centre by mass elsewhere (the model
+    setting ``fine_readout = "peak"``; EXPERIMENTS.md)."""
     k = heat_MK.argmax(-1)
     g = torch.arange(window, device=heat_MK.device)
     near = ((g[None, :] - (k % window)[:, None]).abs() <= 1)[:, None, :] & \
@@ -109,10 +109,10 @@ class FineMatching(nn.Module):
     and per-axis variance (image pixels of the network input)."""
 
     def __init__(self, coarse_dim: int, fine_dim: int, window: int = 5, heads: int = 4, origin: str = "corner",
-                 anchor_dim: int = 0):
+                 anchor_dim: int = 0, readout: str = "mean"):
         super().__init__()
         self.window, self.origin = window, origin
-        self.readout = "mean"  # mean: the heatmap's expectation | peak: the expectation near its maximum
+        self.readout = readout  # mean: the heatmap's expectation | peak: the expectation near its maximum
         self.attn = AttentionLayer(fine_dim, heads, "full")
         self.proj3d = nn.Linear(coarse_dim, fine_dim)
         self.proj_anchor = nn.Linear(anchor_dim, fine_dim) if anchor_dim else None
@@ -140,11 +140,12 @@ class FineMatching(nn.Module):
         return xy, var
 
     def heatmap(self, fine_BCHW: torch.Tensor, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,
-                i_ids: torch.Tensor, coarse_w: int, anchor_MA: torch.Tensor | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                i_ids: torch.Tensor, coarse_w: int, anchor_MA: torch.Tensor | None = None,
+                readout: str | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> expected xy (M, 2), per-axis variance (M, 2), the heatmap's logits (M, w*w) and each window's
         origin (M, 2: image pixels of its first fine pixel's corner; fine pixel k of a row has its centre at
-        origin + 2k + 1), for a loss on the heatmap itself (:func:`..losses.fine_heatmap_loss`)."""
+        origin + 2k + 1), for a loss on the heatmap itself (:func:`..losses.fine_heatmap_loss`). ``readout``
+        overrides the module's (training reads the whole window's expectation, whatever inference uses)."""
         if len(b_ids) == 0:
             z = fine_BCHW.new_zeros((0, 2))
             return z, z, fine_BCHW.new_zeros((0, self.window ** 2)), z
@@ -156,7 +157,7 @@ class FineMatching(nn.Module):
             f3d = f3d + self.proj_anchor(anchor_MA)
         logits = torch.einsum("mkc,mc->mk", win, f3d) / win.shape[-1] ** 0.5  # (M, w*w)
         heat = F.softmax(logits, -1)
-        if self.readout == "peak":
+        if (readout or self.readout) == "peak":
             heat = near_peak(heat, self.window)
         offs = window_coords(self.window, fine_BCHW.device)  # (w*w, 2)
         origin = torch.stack([i_ids % coarse_w, i_ids // coarse_w], -1).float() * 8 - 2 * self._pads()[0]  # (M, 2)

@@ -134,13 +134,14 @@ class GSVisLoc(nn.Module):
             self.scene_encoder = nn.Linear(IN_DIM, cfg.coarse_dim)
         if cfg.align:
             self.point_pe = PointEncoding(cfg.coarse_dim, fourier=cfg.pe_bands)
-            self.aligner = Aligner(cfg.coarse_dim, cfg.attn_heads, cfg.attn_pairs, cfg.attn_backend)
+            self.aligner = Aligner(cfg.coarse_dim, cfg.attn_heads, cfg.attn_pairs, cfg.attn_backend,
+                                   shared=cfg.attn_shared)
         self.coarse = CoarseMatching(cfg.coarse_dim, cfg.temperature, cfg.threshold, cfg.dustbin)
         self.fine = None
         if cfg.fine_level:
             anchor_dim = cfg.kp_dims[0] if self.uses_anchor_features else 0
             self.fine = FineMatching(cfg.coarse_dim, cfg.fine_dim, cfg.window, cfg.fine_heads, cfg.window_origin,
-                                     anchor_dim)
+                                     anchor_dim, cfg.fine_readout)
 
     @property
     def uses_anchor_features(self) -> bool:
@@ -206,7 +207,8 @@ class GSVisLoc(nn.Module):
             dict(log_conf=lc[0], log_bin_pts=lc[1], log_bin_cells=lc[2])
         if fine_b is not None and len(fine_b) and self.fine is not None:
             out["xy"], out["var"], out["fine_logits"], out["fine_origin"] = self.fine.heatmap(
-                fine, pts[fine_b, fine_j], fine_b, fine_i, wc, None if anchor_SA is None else anchor_SA[fine_j])
+                fine, pts[fine_b, fine_j], fine_b, fine_i, wc, None if anchor_SA is None else anchor_SA[fine_j],
+                readout="mean")
         return out
 
     def locate(self, fine_BCHW: torch.Tensor | None, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,

@@ -10,7 +10,7 @@ from .config import TrainConfig, trajectory
 
 # settings of the model config that change inference only, never a weight: a checkpoint that differs in them
 # still fine-tunes or resumes (its value is replaced by the run's)
-INFERENCE_ONLY = ("threshold", "image_width", "image_height")
+INFERENCE_ONLY = ("threshold", "image_width", "image_height", "fine_readout")
 
 
 def save(tr, tag: str = "last") -> Path | None:
