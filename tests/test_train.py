@@ -412,8 +412,9 @@ def test_init_from_starts_at_the_checkpoints_weights(tiny_synth, tmp_path):
 
 
 def test_init_from_a_checkpoint_with_other_inference_settings(tiny_synth, tmp_path):
-    """theta_c and the image size are inference settings: a checkpoint that keeps theta_c = 0.3 and was trained at
-    another size fine-tunes into a theta_c = 0 run, which keeps its own settings."""
+    """theta_c, the image size and the fine read-out are inference settings: a checkpoint that keeps theta_c = 0.3,
+    was trained at another size and reads out the window's mean fine-tunes into a theta_c = 0 run, which keeps its
+    own settings."""
     import json
 
     from stages.artifacts import sha256_file
@@ -422,7 +423,7 @@ def test_init_from_a_checkpoint_with_other_inference_settings(tiny_synth, tmp_pa
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         a = Trainer(TrainConfig(epochs=1), [tiny_synth], tmp_path / "a",
-                    model_config=TINY.with_(threshold=0.3, image_width=TINY.image_width * 2))
+                    model_config=TINY.with_(threshold=0.3, image_width=TINY.image_width * 2, fine_readout="mean"))
         ckpt = save_model(a.model, tmp_path / "theta03.safetensors")
         assert read_model_json(ckpt)["threshold"] == 0.3
         b = Trainer(TrainConfig(epochs=1, init_from=sha256_file(ckpt), minutes=0), [tiny_synth], tmp_path / "b",
@@ -432,6 +433,7 @@ def test_init_from_a_checkpoint_with_other_inference_settings(tiny_synth, tmp_pa
     b.fit()
     meta = json.loads((tmp_path / "b" / "last.json").read_text())
     assert meta["model"]["threshold"] == 0.0 and meta["model"]["image_width"] == TINY.image_width
+    assert TINY.fine_readout == "peak" and meta["model"]["fine_readout"] == "peak"
 
 
 def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
@@ -455,10 +457,12 @@ def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
     assert meta["train"]["config"]["init_from"] == sha256_file(shipped_model("default"))
     assert meta["train"]["global_step"] == 1 and meta["model"]["name"] == "cpu"
     assert meta["train"]["config"]["lr"] == 3e-4  # fine-tuning's rate, not the recipe's 1e-3
-    # the run has the shipped model's architecture, whatever the preset's is now, the preset's theta_c and the
-    # image size asked for
+    # the run has the shipped model's architecture, whatever the preset's is now, the preset's theta_c and fine
+    # read-out, and the image size asked for
     shipped = json.loads(shipped_model("default").with_suffix(".json").read_text())["model"]
-    assert meta["model"] == {**shipped, "threshold": preset("cpu").threshold, "image_width": 160, "image_height": 120}
+    assert "fine_readout" not in shipped  # the window's mean
+    assert meta["model"] == {**shipped, "threshold": preset("cpu").threshold, "fine_readout": "peak",
+                             "image_width": 160, "image_height": 120}
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "c"), "--image-size",
                                  "160x120", "--minutes", "0", "--init-from", "default", "--set",
                                  f"attn_pairs={shipped['attn_pairs'] + 1}", "-q"])
