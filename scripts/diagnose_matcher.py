@@ -96,6 +96,8 @@ def run() -> None:
             # coarse level
             true_cell = np.full(len(q_np), -1)
             true_cell[gt.j_ids] = gt.i_ids
+            true_xy = np.full((len(q_np), 2), np.nan)  # each point's true position (nan: not visible)
+            true_xy[gt.j_ids] = gt.xy
             located = {}  # threshold -> (b, i, j, xy): the matches and where the fine level puts them, once each
             for th in {0.0, th_model}:
                 b, i, j = mutual_nearest(conf, th)
@@ -107,8 +109,6 @@ def run() -> None:
                 dist = np.where(t >= 0, np.maximum(abs(i % wc - t % wc), abs(i // wc - t // wc)), 99)
                 c = conf[0, i, j].numpy()
                 # where the fine level puts each match, against the point's true position (what PnP sees)
-                true_xy = np.full((len(q_np), 2), np.nan)
-                true_xy[gt.j_ids] = gt.xy
                 err = np.linalg.norm(mxy.numpy() - true_xy[j], axis=1)  # nan for points not visible
                 med_at = lambda m: float(np.median(err[m])) if m.any() else None  # noqa: E731
                 r[name] = {"matches": int(len(i)), "exact": float(np.mean(dist == 0)) if len(i) else 0.0,

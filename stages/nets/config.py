@@ -5,10 +5,9 @@ import json
 from dataclasses import asdict, dataclass, fields, replace
 
 SCENE_ENCODERS = ("kpconv", "linear")
-# left out of a model's JSON at these values (the full model, the first design), so that its JSON and the
-# artifacts' recorded config are what they were before the field existed
-ABLATION_DEFAULTS = {"scene_encoder": "kpconv", "align": True, "fine_level": True, "attn_shared": True,
-                     "fine_readout": "mean"}
+# fields left out of a model's JSON at their defaults (the full model, the first design), so that its JSON and
+# the artifacts' recorded config are what they were before the field existed
+OMITTED_AT_DEFAULT = ("scene_encoder", "align", "fine_level", "attn_shared", "fine_readout")
 
 
 @dataclass(frozen=True)
@@ -71,12 +70,12 @@ class ModelConfig:
             raise ValueError("feature dims must be divisible by the number of heads")
 
     def to_json(self) -> dict:
-        """Every field, except ablation switches left at the full model's value: a full model's JSON (and so
-        the config recorded in its artifacts, which a rerun compares) is the same as before the switches
+        """Every field, except those of OMITTED_AT_DEFAULT left at their default: a full model's JSON (and so
+        the config recorded in its artifacts, which a rerun compares) is the same as before those fields
         existed. ``from_json`` fills the defaults back in."""
         d = asdict(self)
-        for k, v in ABLATION_DEFAULTS.items():
-            if d[k] == v:
+        for k in OMITTED_AT_DEFAULT:
+            if d[k] == ModelConfig.__dataclass_fields__[k].default:
                 del d[k]
         return d
 
