@@ -108,6 +108,35 @@ def test_kpconv_is_scale_invariant(rng):
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
+
+def test_training_reuses_the_scene_geometry_with_the_same_outputs_and_gradients():
+    """Training steps on one scene input read the encoder's kernel influences and first-layer input from a cache:
+    outputs and gradients equal a fresh uncached pass; another scene input gets its own."""
+    cfg = small(preset("cpu"))
+    sc1, sc2 = (prepare_scene(random_gaussians(3000, 2, seed=s), cfg) for s in (4, 5))
+
+    def run(net, sc):
+        net.zero_grad()
+        Q, F, A = net.encode_scene(sc)
+        (F.square().mean() + A.square().mean()).backward()
+        return F.detach().clone(), {n: p.grad.clone() for n, p in net.scene_encoder.named_parameters()}
+
+    net = make(cfg).train()
+    want1, want2 = run(make(cfg).eval(), sc1), run(make(cfg).eval(), sc2)  # eval: no cache (GroupNorm only)
+    first = run(net, sc1)
+    cache = net._geo[2]
+    assert ("nb", 0) in cache and "input" in cache and cache[("nb", 0)].shape[0] == len(sc1.pyramid.points[0])
+    cache[("nb", 0)] = cache[("nb", 0)] * 0  # the second step must read the cache: spoiled, it changes the output
+    spoiled = run(net, sc1)
+    assert not torch.allclose(spoiled[0], first[0])
+    net._geo = None
+    for sc, want in ((sc1, want1), (sc1, want1), (sc2, want2), (sc1, want1)):
+        got = run(net, sc)
+        torch.testing.assert_close(got[0], want[0])
+        for n in want[1]:
+            torch.testing.assert_close(got[1][n], want[1][n], msg=n)
+    assert net._geo[0]() is sc1
+
 def test_dual_softmax_and_mnn_hand_made():
     sim = torch.log(torch.tensor([[[4.0, 1.0, 1.0], [1.0, 1.0, 1.0], [1.0, 1.0, 8.0]]]))
     conf = dual_softmax(sim)

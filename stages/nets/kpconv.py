@@ -39,25 +39,45 @@ class KPConv(nn.Module):
         self.sigma = sigma_ratio
         self.chunk = chunk
 
+    def influence(self, q_pts_M3: torch.Tensor, s_pts_N3: torch.Tensor, neighbors_MH: torch.Tensor,
+                  radius: float) -> torch.Tensor:
+        """(M, K, H) kernel influence of each neighbour on each kernel point: geometry only (no weights), so one
+        result serves every KPConv with the same points, neighbours and radius."""
+        with torch.no_grad():
+            s_pts = torch.cat([s_pts_N3, s_pts_N3.new_full((1, 3), 1e6)], 0) / radius  # (N+1, 3), shadow far away
+            q_pts = q_pts_M3 / radius
+            outs = []
+            for a in range(0, q_pts.shape[0], self.chunk):
+                rel = s_pts[neighbors_MH[a:a + self.chunk]] - q_pts[a:a + self.chunk, None, :]  # (m, H, 3)
+                dist = torch.linalg.norm(rel[:, :, None, :] - self.kernel, dim=-1)  # (m, H, K)
+                outs.append(torch.clamp(1.0 - dist / self.sigma, min=0.0).transpose(1, 2))  # (m, K, H)
+            K, H = self.kernel.shape[0], neighbors_MH.shape[1]
+            return torch.cat(outs, 0) if outs else q_pts.new_zeros((0, K, H))
+
+    def gather(self, feats_NC: torch.Tensor, neighbors_MH: torch.Tensor, influence_MKH: torch.Tensor
+               ) -> torch.Tensor:
+        """(M, K, Cin): each kernel point's influence-weighted sum of its neighbours' features."""
+        feats = torch.cat([feats_NC, feats_NC.new_zeros((1, feats_NC.shape[1]))], 0)  # (N+1, Cin), shadow zero
+        outs = [torch.bmm(influence_MKH[a:a + self.chunk].to(feats.dtype), feats[neighbors_MH[a:a + self.chunk]])
+                for a in range(0, neighbors_MH.shape[0], self.chunk)]
+        return torch.cat(outs, 0) if outs else feats_NC.new_zeros((0, self.weight.shape[0], feats_NC.shape[1]))
+
     def forward(self, q_pts_M3: torch.Tensor, s_pts_N3: torch.Tensor, neighbors_MH: torch.Tensor,
-                feats_NC: torch.Tensor, radius: float) -> torch.Tensor:
-        """q_pts (M, 3), s_pts (N, 3), neighbors (M, H) into s_pts (N = shadow), feats (N, Cin) -> (M, Cout)."""
+                feats_NC: torch.Tensor, radius: float, influence: torch.Tensor | None = None,
+                gathered: torch.Tensor | None = None) -> torch.Tensor:
+        """q_pts (M, 3), s_pts (N, 3), neighbors (M, H) into s_pts (N = shadow), feats (N, Cin) -> (M, Cout).
+
+        ``influence`` (from :meth:`influence`) or ``gathered`` (from :meth:`gather`, for inputs that are constant)
+        skip what they hold; the result is the same."""
         N = s_pts_N3.shape[0]
-        s_pts = torch.cat([s_pts_N3, s_pts_N3.new_full((1, 3), 1e6)], 0) / radius  # (N+1, 3), shadow far away
-        q_pts = q_pts_M3 / radius
-        feats = torch.cat([feats_NC, feats_NC.new_zeros((1, feats_NC.shape[1]))], 0)  # (N+1, Cin)
         K, Cin, Cout = self.weight.shape
-        outs = []
-        for a in range(0, q_pts.shape[0], self.chunk):
-            inds = neighbors_MH[a:a + self.chunk]  # (m, H)
-            rel = s_pts[inds] - q_pts[a:a + self.chunk, None, :]  # (m, H, 3)
-            dist = torch.linalg.norm(rel[:, :, None, :] - self.kernel, dim=-1)  # (m, H, K)
-            w = torch.clamp(1.0 - dist / self.sigma, min=0.0).transpose(1, 2)  # (m, K, H)
-            wf = torch.bmm(w, feats[inds])  # (m, K, Cin)
-            out = wf.reshape(-1, K * Cin) @ self.weight.reshape(K * Cin, Cout)  # (m, Cout)
-            count = (inds < N).sum(1, keepdim=True).clamp(min=1)  # (m, 1)
-            outs.append(out / count)
-        return torch.cat(outs, 0) if outs else feats_NC.new_zeros((0, Cout))
+        if gathered is None:
+            if influence is None:
+                influence = self.influence(q_pts_M3, s_pts_N3, neighbors_MH, radius)
+            gathered = self.gather(feats_NC, neighbors_MH, influence)
+        out = gathered.reshape(-1, K * Cin) @ self.weight.reshape(K * Cin, Cout)  # (M, Cout)
+        count = (neighbors_MH < N).sum(1, keepdim=True).clamp(min=1)  # (M, 1)
+        return out / count
 
 
 class StackedGroupNorm(nn.Module):
@@ -90,8 +110,8 @@ class ConvBlock(nn.Module):
         self.conv = KPConv(in_dim, out_dim)
         self.norm = StackedGroupNorm(groups, out_dim)
 
-    def forward(self, q, s, nb, x, radius, lengths):
-        return F.leaky_relu(self.norm(self.conv(q, s, nb, x, radius), lengths), 0.1)
+    def forward(self, q, s, nb, x, radius, lengths, influence=None, gathered=None):
+        return F.leaky_relu(self.norm(self.conv(q, s, nb, x, radius, influence, gathered), lengths), 0.1)
 
 
 class ResidualBlock(nn.Module):
@@ -107,9 +127,9 @@ class ResidualBlock(nn.Module):
         self.shortcut = UnaryBlock(in_dim, out_dim, groups, relu=False) if in_dim != out_dim else None
         self.strided = strided
 
-    def forward(self, q, s, nb, x, radius, q_lengths, s_lengths):
+    def forward(self, q, s, nb, x, radius, q_lengths, s_lengths, influence=None):
         h = self.unary1(x, s_lengths) if self.unary1 is not None else x
-        h = F.leaky_relu(self.norm(self.conv(q, s, nb, h, radius), q_lengths), 0.1)
+        h = F.leaky_relu(self.norm(self.conv(q, s, nb, h, radius, influence), q_lengths), 0.1)
         h = self.unary2(h, q_lengths)
         sc = x
         if self.strided:  # max-pool the input over each coarse point's neighbourhood
@@ -138,13 +158,30 @@ class KPFCNNEncoder(nn.Module):
                                  ResidualBlock(c3, c3, groups)])
 
     def forward(self, feats_NC: torch.Tensor, points: list[torch.Tensor], neighbors: list[torch.Tensor],
-                pools: list[torch.Tensor], lengths: list[list[int]], radii: list[float]
+                pools: list[torch.Tensor], lengths: list[list[int]], radii: list[float], cache: dict | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``cache``: a dict kept with one scene input (empty the first time), where what depends only on the
+        scene (each neighbourhood's kernel influences, the first layer's weighted input, which has no weights
+        before it) is stored and read back, so that training steps on the same scene input skip it (the stage-0
+        geometry was ~half of the encoder's forward time at 80K Gaussians, BENCHMARKS.md). Same result."""
         p, nb, pl, ln, r = points, neighbors, pools, lengths, radii
-        x = self.s1[0](p[0], p[0], nb[0], feats_NC, r[0], ln[0])
-        x = x1 = self.s1[1](p[0], p[0], nb[0], x, r[0], ln[0], ln[0])  # (N0, c1)
+        c = {} if cache is None else cache
+
+        def infl(key, conv, q, s_, n, rad):
+            if key not in c:
+                c[key] = conv.influence(q, s_, n, rad)
+            return c[key]
+
+        i0 = infl(("nb", 0), self.s1[0].conv, p[0], p[0], nb[0], r[0])
+        if "input" not in c:  # the encoder's input features are constant: so is the first layer's gathered input
+            with torch.no_grad():
+                c["input"] = self.s1[0].conv.gather(feats_NC, nb[0], i0)
+        x = self.s1[0](p[0], p[0], nb[0], feats_NC, r[0], ln[0], gathered=c["input"])
+        x = x1 = self.s1[1](p[0], p[0], nb[0], x, r[0], ln[0], ln[0], influence=i0)  # (N0, c1)
         for s, blocks in ((1, self.s2), (2, self.s3)):
-            x = blocks[0](p[s], p[s - 1], pl[s - 1], x, r[s - 1], ln[s], ln[s - 1])  # pool to stage s
+            ip = infl(("pool", s), blocks[0].conv, p[s], p[s - 1], pl[s - 1], r[s - 1])
+            x = blocks[0](p[s], p[s - 1], pl[s - 1], x, r[s - 1], ln[s], ln[s - 1], influence=ip)  # pool to s
+            i_s = infl(("nb", s), blocks[1].conv, p[s], p[s], nb[s], r[s])
             for blk in blocks[1:]:
-                x = blk(p[s], p[s], nb[s], x, r[s], ln[s], ln[s])
+                x = blk(p[s], p[s], nb[s], x, r[s], ln[s], ln[s], influence=i_s)
         return x, x1  # (N_g, c3), (N0, c1)

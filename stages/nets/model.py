@@ -25,6 +25,7 @@ created, so its checkpoint holds only the weights it uses:
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -148,6 +149,21 @@ class GSVisLoc(nn.Module):
         c = self.cfg
         return c.fine_level and c.fine_query == "anchor" and c.scene_encoder == "kpconv"
 
+    def _geometry_cache(self, scene: SceneInput, feats: torch.Tensor) -> dict | None:
+        """The encoder's cache of what depends only on ``scene`` (KPFCNNEncoder.forward), kept for the last scene
+        input that training encoded: a training epoch encodes the same input at every step of its scene. One
+        scene's worth (~250 MB at 80K Gaussians), dropped when another input, device or autocast state comes;
+        none at inference, which encodes a scene once."""
+        if not self.training:
+            return None
+        key = (feats.device, torch.is_autocast_enabled(feats.device.type))
+        held = getattr(self, "_geo", None)
+        if held is not None and held[0]() is scene and held[1] == key:
+            return held[2]
+        cache: dict = {}
+        self._geo = (weakref.ref(scene), key, cache)
+        return cache
+
     def encode_scene(self, scene: SceneInput) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """-> points Q (S, 3), features F_s (S, C_c) and anchor features (S, C_1) or None, of one scene."""
         t = scene.torch(next(self.parameters()).device)
@@ -156,7 +172,8 @@ class GSVisLoc(nn.Module):
                 raise ValueError("this SceneInput has no sampled Gaussians: prepare it with the model's config")
             ids = t["sample_ids"]
             return t["points"][0][ids], self.scene_encoder(t["feats"][ids]), None
-        f, f1 = self.scene_encoder(t["feats"], t["points"], t["neighbors"], t["pools"], t["lengths"], t["radii"])
+        f, f1 = self.scene_encoder(t["feats"], t["points"], t["neighbors"], t["pools"], t["lengths"], t["radii"],
+                                   cache=self._geometry_cache(scene, t["feats"]))
         if self.cfg.anchor == "centroid":
             return t["points"][-1], self.scene_proj(f), None
         if "anchor_ids" not in t:
