@@ -1,22 +1,19 @@
 #!/usr/bin/env bash
 # The demo room's single-scene model (gsvisloc_cli/weights/demo_room.*), made as the README says:
 # the demo room (synth seed 0, 100K Gaussians) with 150 mapping views on its training path, given as a user
-# has it (scene.ply + sparse/0 + images), trained by the default recipe of 26c2627 for 30 minutes (two attention
-# pairs, Adam 3e-4, LoFTR's fine loss, 20K Gaussians and the window's mean as the fine read-out, pinned here so
-# that the script reproduces the shipped model; the cpu preset's defaults are one pair, 1e-3, the heatmap
-# cross-entropy, 80K Gaussians and the near-peak read-out since, EXPERIMENTS.md); the demo's 10 test views lie
-# on another path and are seen neither in training nor in its validation (every 8th mapping view).
+# has it (scene.ply + sparse/0 + images), trained by the default recipe (no flag) for 30 minutes; the demo's 10
+# test views lie on another path and are seen neither in training nor in its validation (every 8th mapping view).
 #   bash scripts/demo_model.sh WORK_DIR [MINUTES]
 set -euo pipefail
 work=${1:?usage: demo_model.sh WORK_DIR [MINUTES]}
 minutes=${2:-30}
 here=$(cd "$(dirname "$0")" && pwd)
+rev=$(git -C "$here" rev-parse --short HEAD 2>/dev/null || echo "an unknown commit")
 mkdir -p "$work"
 [ -d "$work/demo_src" ] || gsvisloc synth "$work/demo_src" --kind room --seed 0 --gaussians 100000 --views 150 \
     --test-views 10 -q
 [ -d "$work/demo_train" ] || python3 "$here/user_scene.py" "$work/demo_src" "$work/demo_train"
-gsvisloc train --scenes "$work/demo_train" -o "$work/demo_run" --minutes "$minutes" --snapshot-minutes 10 \
-    --lr 3e-4 --set attn_pairs=2 --set fine_target=l2 --set num_gaussians=20000 --set fine_readout=mean
+gsvisloc train --scenes "$work/demo_train" -o "$work/demo_run" --minutes "$minutes" --snapshot-minutes 10
 python3 "$here/package_model.py" "$work/demo_run/last.safetensors" \
     --out "$here/../gsvisloc_cli/weights/demo_room.safetensors" \
-    --note "demo room single-scene model: bash scripts/demo_model.sh WORK $minutes (synth room seed 0, 100K Gaussians, 150 mapping views, every 8th held out for validation; gsvisloc train --scenes WORK/demo_train --minutes $minutes --lr 3e-4 --set attn_pairs=2 --set fine_target=l2 --set num_gaussians=20000 --set fine_readout=mean (the default recipe of 26c2627), last checkpoint; the demo's 10 test views are on another path)"
+    --note "demo room single-scene model: bash scripts/demo_model.sh WORK $minutes (synth room seed 0, 100K Gaussians, 150 mapping views, every 8th held out for validation; gsvisloc train --scenes WORK/demo_train -o WORK/demo_run --minutes $minutes (the default recipe of $rev), last checkpoint; the demo's 10 test views are on another path)"
