@@ -24,7 +24,7 @@ def train_cmd(
     epochs: Optional[int] = typer.Option(None, help="Epochs (passes over every training view; default: the "
                                                     "recipe's, cpu 1000: --minutes ends the run, paper 100)."),
     lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: the recipe's, cpu 1e-3, paper "
-                                                  "1e-4; with --init-from cpu 3e-4, paper 1e-4)."),
+                                                  "1e-4; the same with --init-from)."),
     batch_size: Optional[int] = typer.Option(None, help="Views per step, sharing one scene encoding (default: "
                                                         "the recipe's, cpu 4, paper 1)."),
     schedule: Optional[str] = typer.Option(None, help="Learning rate: cosine (warm-up, then decay to 5 % over "
@@ -56,7 +56,7 @@ def train_cmd(
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
     init_from: Optional[str] = typer.Option(None, "--init-from", metavar="CKPT|default",
                                             help="Start from this model checkpoint's weights, with a fresh optimizer "
-                                                 "(fine-tuning). 'default' names the shipped cross-scene model "
+                                                 "(fine-tuning). 'default' names the shipped default model "
                                                  "(README: 10 minutes of it against 10 from scratch). The run "
                                                  "takes the checkpoint's architecture (--set model keys on top "
                                                  "must not change it; the preset gives the training recipe)."),

@@ -111,11 +111,11 @@ def test_lr_schedule_warms_up_and_decays_over_steps_or_minutes():
     assert lr_factor(TrainConfig(schedule="constant", warmup_steps=0), 7, 10, 1e9) == 1.0
 
 
-def test_fine_tuning_takes_its_own_learning_rate_unless_one_is_given():
-    from stages.training.config import FINETUNE_LR, RECIPES
+def test_the_recipe_gives_the_learning_rate_unless_one_is_given_fine_tuning_too():
+    from stages.training.config import RECIPES
 
     assert TrainConfig.for_preset("cpu").lr == RECIPES["cpu"]["lr"] == 1e-3
-    assert TrainConfig.for_preset("cpu", init_from="ab" * 32).lr == FINETUNE_LR["cpu"] == 3e-4
+    assert TrainConfig.for_preset("cpu", init_from="ab" * 32).lr == 1e-3
     assert TrainConfig.for_preset("cpu", init_from="ab" * 32, lr=2e-3).lr == 2e-3
     assert TrainConfig.for_preset("paper", init_from="ab" * 32).lr == 1e-4
     # the fine loss: the heatmap cross-entropy for the cpu recipe, LoFTR's (the paper's) for the paper preset
@@ -437,9 +437,9 @@ def test_init_from_a_checkpoint_with_other_inference_settings(tiny_synth, tmp_pa
 
 
 def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
-    """`--init-from default` fine-tunes the shipped cross-scene model in its own architecture (the preset's may
-    differ: since H3 the cpu preset has one attention pair, the shipped model two); a --set that changes it is
-    refused; a path that does not exist is bad input, not the shipped model."""
+    """`--init-from default` fine-tunes the shipped model in its own architecture (which the preset's may come to
+    differ from); a --set that changes it is refused; a path that does not exist is bad input, not the shipped
+    model."""
     import json
 
     from typer.testing import CliRunner
@@ -456,11 +456,10 @@ def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
     meta = json.loads((run / "last.json").read_text())
     assert meta["train"]["config"]["init_from"] == sha256_file(shipped_model("default"))
     assert meta["train"]["global_step"] == 1 and meta["model"]["name"] == "cpu"
-    assert meta["train"]["config"]["lr"] == 3e-4  # fine-tuning's rate, not the recipe's 1e-3
+    assert meta["train"]["config"]["lr"] == 1e-3  # the recipe's rate
     # the run has the shipped model's architecture, whatever the preset's is now, the preset's theta_c and fine
     # read-out, and the image size asked for
     shipped = json.loads(shipped_model("default").with_suffix(".json").read_text())["model"]
-    assert "fine_readout" not in shipped  # the window's mean
     assert meta["model"] == {**shipped, "threshold": preset("cpu").threshold, "fine_readout": "peak",
                              "image_width": 160, "image_height": 120}
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "c"), "--image-size",

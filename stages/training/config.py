@@ -19,9 +19,9 @@ RECIPES = {
     "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0,
                   fine_target="l2"),
 }
-# The learning rate of a run that starts from trained weights (``--init-from``) unless --lr is given: fine-tuning
-# the shipped model at the cpu recipe's 1e-3 did worse than at 3e-4 on both rooms measured (EXPERIMENTS.md)
-FINETUNE_LR = {"cpu": 3e-4, "paper": 1e-4}
+# A run that starts from trained weights (``--init-from``) takes the recipe's rate too: fine-tuning a model of the
+# current design at 1e-3 was ahead of 3e-4 (room101, EXPERIMENTS.md; 3e-4 was better only for the model of the
+# first design shipped before)
 
 # What a checkpoint written before a field existed was trained with (from_json fills these in, so that an old
 # run's trajectory and a resumed old run stay what they were).
@@ -100,15 +100,11 @@ class TrainConfig:
 
     @classmethod
     def for_preset(cls, preset: str = "cpu", **overrides) -> "TrainConfig":
-        """The preset's recipe (RECIPES), with the given settings (None: the recipe's) on top; a run with
-        ``init_from`` takes FINETUNE_LR unless an lr is given."""
+        """The preset's recipe (RECIPES), with the given settings (None: the recipe's) on top."""
         if preset not in RECIPES:
             raise InputError(f"--preset {preset!r}: expected one of {', '.join(RECIPES)}")
         given = {k: v for k, v in overrides.items() if v is not None}
-        recipe = dict(RECIPES[preset])
-        if given.get("init_from"):
-            recipe["lr"] = FINETUNE_LR[preset]
-        return cls(preset=preset, **{**recipe, **given})
+        return cls(preset=preset, **{**RECIPES[preset], **given})
 
     def to_json(self) -> dict:
         return asdict(self)
