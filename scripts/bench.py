@@ -2,6 +2,7 @@
 """The gsvisloc benchmark harness: run by hand, paste the printed markdown into BENCHMARKS.md.
 
     python3 scripts/bench.py prep-gs [--gaussians 1000000] [--repeat 3]
+    python3 scripts/bench.py train-step --scene DIR [--train-gaussians 80000]
     python3 scripts/bench.py all
 
 Each case prints a markdown section with the machine, what was measured and whether the target holds.
@@ -285,14 +286,24 @@ def _bench_refine(args) -> str:
     return bench_refine(args)
 
 
+@case("train-step")
+def _bench_train_step(args) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_train import bench_train_step
+
+    return bench_train_step(args)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("case", choices=sorted(CASES) + ["all"])
     ap.add_argument("--gaussians", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--presets", default="cpu,paper", help="match case: which model presets")
+    ap.add_argument("--scene", help="train-step case: the scene folder to train on")
+    ap.add_argument("--train-gaussians", type=int, help="train-step case: Gaussians in (default: the cpu preset's)")
     args = ap.parse_args()
-    names = sorted(CASES) if args.case == "all" else [args.case]
+    names = [n for n in sorted(CASES) if n != "train-step" or args.scene] if args.case == "all" else [args.case]
     print(f"Machine: {machine()}; {time.strftime('%Y-%m-%d')}\n")
     for name in names:
         print(CASES[name](args) + "\n")

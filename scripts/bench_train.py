@@ -1,0 +1,94 @@
+"""``bench.py train-step``: where a training step's time goes (the cpu preset's recipe, one scene).
+
+Times each part of ``Trainer.train_step`` by wrapping the model's stages and the backward pass, with the scene
+encoder's reuse of the scene geometry on (as training runs) and off (every step computes it again).
+"""
+from __future__ import annotations
+
+import collections
+import os
+import tempfile
+import time
+import warnings
+
+import numpy as np
+
+PARTS = [("encode_scene", "scene encoder forward (KPConv)"), ("image", "image encoder forward"),
+         ("aligner", "alignment forward"), ("coarse", "coarse matching forward"), ("fine", "fine heatmaps forward"),
+         ("backward", "backward (all of it)"), ("step", "Adam step")]
+
+
+def _wrap(obj, name: str, label: str, times: dict) -> None:
+    f = getattr(obj, name)
+
+    def timed(*a, **k):
+        t = time.perf_counter()
+        r = f(*a, **k)
+        times[label].append(time.perf_counter() - t)
+        return r
+
+    setattr(obj, name, timed)
+
+
+def time_steps(scene: str, gaussians: int | None, steps: int, reuse: bool, run_dir: str
+               ) -> tuple[float, dict, int]:
+    """(median step seconds, {part: median seconds}, points in the scene input) over steps 3.. of epoch 0;
+    ``run_dir`` keeps the depth maps rendered for the ground truth, so that a second call does not redo them."""
+    import torch
+
+    from stages.nets.config import preset
+    from stages.training.config import TrainConfig
+    from stages.training.loop import Trainer
+
+    mcfg = preset("cpu") if gaussians is None else preset("cpu").with_(num_gaussians=gaussians)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = Trainer(TrainConfig.for_preset("cpu", minutes=30), [scene], run_dir, model_config=mcfg)
+    m, times = tr.model, collections.defaultdict(list)
+    if not reuse:
+        m._geometry_cache = lambda scene_in, feats: {}  # a fresh cache at every call: nothing reused
+    for obj, name, label in ((m, "encode_scene", "encode_scene"), (m.image_encoder, "forward", "image"),
+                             (m.aligner, "forward", "aligner"), (m.coarse, "log_confidence", "coarse"),
+                             (m.fine, "heatmap", "fine"), (tr.opt, "step", "step")):
+        _wrap(obj, name, label, times)
+    backward = torch.Tensor.backward
+
+    def timed_backward(self, *a, **k):
+        t = time.perf_counter()
+        backward(self, *a, **k)
+        times["backward"].append(time.perf_counter() - t)
+
+    torch.Tensor.backward = timed_backward
+    try:
+        total = []
+        for k in range(steps):
+            t = time.perf_counter()
+            tr.train_step(0, k)
+            total.append(time.perf_counter() - t)
+    finally:
+        torch.Tensor.backward = backward
+    skip = 2  # the first steps prepare the scene input and warm up
+    n = len(tr._scene_input(tr.train_scenes[0], 0, 0).pyramid.points[0])
+    return float(np.median(total[skip:])), {k: float(np.median(v[skip:])) for k, v in times.items()}, n
+
+
+def bench_train_step(args) -> str:
+    import torch
+
+    if not args.scene:
+        raise SystemExit("train-step needs --scene DIR (a scene folder as `gsvisloc train --scenes` takes)")
+    steps = max(args.repeat, 3) + 2
+    load0 = os.getloadavg()[0]
+    rows = {}
+    with tempfile.TemporaryDirectory() as run_dir:
+        for reuse in (True, False):
+            rows[reuse] = time_steps(args.scene, args.train_gaussians, steps, reuse, run_dir)
+    n = rows[True][2]
+    out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch 4 at 320x240, "
+           f"{torch.get_num_threads()} threads (median of steps 3-{steps})", "",
+           "| part | seconds, scene geometry reused (training) | seconds, computed at every step |", "|---|---|---|"]
+    for key, label in PARTS:
+        out.append(f"| {label} | {rows[True][1].get(key, 0):.3f} | {rows[False][1].get(key, 0):.3f} |")
+    out.append(f"| **whole step** | **{rows[True][0]:.3f}** | **{rows[False][0]:.3f}** |")
+    out += ["", f"1-minute load average before / after: {load0:.2f} / {os.getloadavg()[0]:.2f}."]
+    return "\n".join(out)
