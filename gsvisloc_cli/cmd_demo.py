@@ -15,22 +15,21 @@ from .weights import resolve_model
 def demo_cmd(
     work: Optional[Path] = typer.Option(None, "--work", help="Folder for the scene and outputs "
                                                              "(default: ~/.cache/gsvisloc/demo)."),
-    cross_scene: bool = typer.Option(False, "--cross-scene", "--unseen",
-                                     help="Use the shipped cross-scene model instead of the room's own single-scene "
-                                          "model. It started from the room's model and then trained on 200 other "
-                                          "scenes, so this is not a zero-shot figure (scripts/eval_unseen.py "
-                                          "measures that)."),
+    unseen: bool = typer.Option(False, "--unseen", "--cross-scene",
+                                help="Use the shipped default model instead of the room's own: it was trained on "
+                                     "another room (README, The shipped models) and never saw this one, so this "
+                                     "is a zero-shot figure (scripts/eval_unseen.py measures more scenes)."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (default: the demo room's "
-                                                                     "model; with --cross-scene the shipped one)."),
+                                                                     "model; with --unseen the shipped default)."),
     oracle_matches: bool = typer.Option(False, "--oracle-matches", help="Matches from the ground truth instead of "
                                                                         "the network (checks pnp/refine/evaluate)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations."),
     json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
     """Make (or reuse) the demo room and localize its 19 held-out views: by default with the model
-    trained on that room's mapping views (the paper's single-scene protocol), with --cross-scene by the shipped
-    cross-scene model, with --oracle-matches from ground-truth matches; prints the figures before (PnP) and
-    after refinement."""
+    trained on that room's mapping views (the paper's single-scene protocol), with --unseen by the shipped
+    default model (trained on another room), with --oracle-matches from ground-truth matches; prints the
+    figures before (PnP) and after refinement."""
     from rich import box
     from rich.table import Table
 
@@ -42,12 +41,12 @@ def demo_cmd(
         title = "ORACLE MATCHES, not the network"
     elif model is not None:
         title = f"model {model}"
-    elif cross_scene:
-        title = "the shipped cross-scene model (started from this room's model, then 200 other scenes)"
+    elif unseen:
+        title = "the shipped default model (trained on another room; never saw this one)"
     else:
         title = "the room's single-scene model, trained on its mapping views (not these)"
     if not oracle_matches:
-        model = resolve_model(model, "default" if cross_scene else "demo_room")
+        model = resolve_model(model, "default" if unseen else "demo_room")
     res = demo.run(work, model, oracle_matches, refine_iterations, log=(lambda s: None) if quiet else
                    (lambda s: err.print(s, soft_wrap=True)))
     res["what"] = title

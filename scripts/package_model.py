@@ -21,6 +21,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--threshold", type=float, default=None, help="θc to ship (default: the checkpoint's).")
+    p.add_argument("--fine-readout", choices=("mean", "peak"), default=None,
+                   help="Fine read-out to ship (default: the checkpoint's); like θc, an inference setting.")
     p.add_argument("--note", default="")
     p.add_argument("--out", type=Path, default=None, help="Output NAME.safetensors (default: the shipped model).")
     a = p.parse_args()
@@ -33,6 +35,8 @@ def main():
     meta = json.loads(cfg_path.read_text())
     if a.threshold is not None:
         meta["model"]["threshold"] = a.threshold
+    if a.fine_readout is not None:
+        meta["model"]["fine_readout"] = a.fine_readout
     train = meta.pop("train", {})
     train.pop("param_groups", None)  # optimizer bookkeeping, not needed to use the model
     meta["provenance"] = {"note": a.note, "source_checkpoint_sha256": sha256_file(weights), "train": train}

@@ -9,8 +9,8 @@ cache folder, rendering only those 19 views (synth draws the Gaussians and each 
 this is the same ``scene.ply`` and the same images as the full synth scene).
 
 The network's real pipeline runs (match -> pnp -> refine) with the model given: the CLI passes the demo room's
-single-scene model, or with ``--cross-scene`` the shipped cross-scene model (which started from the room's
-model before its cross-scene training). With ``oracle=True`` the matches come from the ground truth, which checks
+single-scene model, or with ``--unseen`` the shipped default model (a single-scene model of another room, so
+a zero-shot figure). With ``oracle=True`` the matches come from the ground truth, which checks
 pnp, refine and evaluate but not the network, and the output says so.
 """
 from __future__ import annotations

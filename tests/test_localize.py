@@ -123,10 +123,10 @@ def test_a_missing_shipped_model_is_a_clear_error(monkeypatch, small_room, tmp_p
 
 
 @pytest.mark.slow
-def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_cross_scene_one(demo_work):
+def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_default_one(demo_work):
     """`gsvisloc demo` runs the network chain with the demo room's single-scene model on the room's 19 held-out
-    mapping views (README: 89 % within 5 cm/5° after 3 GS-CPR iterations, PnP median 27 cm); `--cross-scene`
-    (also spelled `--unseen`) with the shipped cross-scene model. The floor (half the views after refinement)
+    mapping views (README: Measured results); `--unseen` (also spelled `--cross-scene`) with the shipped default
+    model, trained on another room. The floor (half the views after refinement)
     sits well below the measured figure so that a last-bit change of the CPU's arithmetic cannot flip it."""
     from gsvisloc_cli.weights import default_model, shipped_model
     from stages.artifacts import sha256_file
@@ -146,13 +146,13 @@ def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_cro
     r = runner.invoke(app, ["demo", "--work", str(demo_work), "--cross-scene", "--refine-iterations", "1", "--json"])
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
-    assert res["model"] == str(default_model()) and "cross-scene" in res["what"]
+    assert res["model"] == str(default_model()) and "default model" in res["what"]
     assert res["final"]["num_queries"] == 19
 
 
 def test_shipped_model_scripts_orbit_eval_package(tiny_synth, tiny_model, tmp_path):
     """scripts/orbit_views.py -> a scene folder; scripts/eval_unseen.py localizes it; package_model.py copies a
-    checkpoint with its threshold set."""
+    checkpoint with its threshold and fine read-out set."""
     import subprocess
     import sys
     from pathlib import Path
@@ -183,8 +183,10 @@ def test_shipped_model_scripts_orbit_eval_package(tiny_synth, tiny_model, tmp_pa
     res = json.loads((tmp_path / "ev" / "eval_unseen.json").read_text())
     assert res["pooled"]["pnp"]["num_queries"] == 3 and "views" in res["per_scene"]
     out = tmp_path / "pkg" / "m.safetensors"
+    want = "mean" if read_model_json(tiny_model).get("fine_readout", "mean") == "peak" else "peak"  # the other one
     r = subprocess.run([sys.executable, str(scripts / "package_model.py"), str(tiny_model), "--threshold", "0.1",
-                        "--note", "test", "--out", str(out)], capture_output=True, text=True)
+                        "--fine-readout", want, "--note", "test", "--out", str(out)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     assert sha256_file(out) == sha256_file(tiny_model) and read_model_json(out)["threshold"] == 0.1
+    assert read_model_json(out)["fine_readout"] == want
     assert json.loads(out.with_suffix(".json").read_text())["provenance"]["note"] == "test"
