@@ -81,6 +81,7 @@ def test_the_shipped_model_is_there_and_small():
     assert size <= 50 * 2 ** 20
     model, model_id = load_model(path)
     assert model.cfg.name == "cpu" and len(model_id) == 64
+    assert "scripts/default_model.sh" in json.loads(path.with_suffix(".json").read_text())["provenance"]["note"]
     from gsvisloc_cli.weights import shipped_model
 
     room = shipped_model("demo_room")  # the demo's single-scene model, with how it was made
