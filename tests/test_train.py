@@ -548,9 +548,10 @@ def test_train_cross_gpu_script_first_steps_on_cpu(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert len(list((tmp_path / "work" / "cross" / "train").iterdir())) == 3
     parts = sorted(out.glob("model.safetensors.part*"))
-    assert len(parts) >= 2 and all(p.stat().st_size <= 15 * 2**20 for p in parts)  # each comes back from $OUT
+    assert parts and all(p.stat().st_size <= 15 * 2**20 for p in parts)  # each comes back from $OUT
     joined = tmp_path / "model.safetensors"
     joined.write_bytes(b"".join(p.read_bytes() for p in parts))
+    assert len(parts) == -(-joined.stat().st_size // (15 * 2**20))  # as few pieces as the limit allows
     (tmp_path / "model.json").write_text((out / "model.json").read_text())
     model, _ = load_model(joined)
     meta = json.loads((out / "model.json").read_text())
