@@ -57,8 +57,8 @@ class KPConv(nn.Module):
     def gather(self, feats_NC: torch.Tensor, neighbors_MH: torch.Tensor, influence_MKH: torch.Tensor
                ) -> torch.Tensor:
         """(M, K, Cin): each kernel point's influence-weighted sum of its neighbours' features."""
-        feats = torch.cat([feats_NC, feats_NC.new_zeros((1, feats_NC.shape[1]))], 0)  # (N+1, Cin), shadow zero
-        outs = [torch.bmm(influence_MKH[a:a + self.chunk].to(feats.dtype), feats[neighbors_MH[a:a + self.chunk]])
+        feats = _pad(feats_NC)
+        outs = [torch.bmm(influence_MKH[a:a + self.chunk], feats[neighbors_MH[a:a + self.chunk]])
                 for a in range(0, neighbors_MH.shape[0], self.chunk)]
         return torch.cat(outs, 0) if outs else feats_NC.new_zeros((0, self.weight.shape[0], feats_NC.shape[1]))
 
@@ -68,16 +68,27 @@ class KPConv(nn.Module):
         """q_pts (M, 3), s_pts (N, 3), neighbors (M, H) into s_pts (N = shadow), feats (N, Cin) -> (M, Cout).
 
         ``influence`` (from :meth:`influence`) or ``gathered`` (from :meth:`gather`, for inputs that are constant)
-        skip what they hold; the result is the same."""
+        skip what they hold; the result is the same. Without them, chunk by chunk (memory bounded by the chunk)."""
         N = s_pts_N3.shape[0]
         K, Cin, Cout = self.weight.shape
-        if gathered is None:
-            if influence is None:
-                influence = self.influence(q_pts_M3, s_pts_N3, neighbors_MH, radius)
-            gathered = self.gather(feats_NC, neighbors_MH, influence)
-        out = gathered.reshape(-1, K * Cin) @ self.weight.reshape(K * Cin, Cout)  # (M, Cout)
+        W = self.weight.reshape(K * Cin, Cout)
+        if gathered is not None:
+            out = gathered.reshape(-1, K * Cin) @ W  # (M, Cout)
+        else:
+            feats, outs = _pad(feats_NC), []
+            for a in range(0, q_pts_M3.shape[0], self.chunk):
+                inds = neighbors_MH[a:a + self.chunk]  # (m, H)
+                w = influence[a:a + self.chunk] if influence is not None else \
+                    self.influence(q_pts_M3[a:a + self.chunk], s_pts_N3, inds, radius)  # (m, K, H)
+                outs.append(torch.bmm(w, feats[inds]).reshape(-1, K * Cin) @ W)  # (m, Cout)
+            out = torch.cat(outs, 0) if outs else feats_NC.new_zeros((0, Cout))
         count = (neighbors_MH < N).sum(1, keepdim=True).clamp(min=1)  # (M, 1)
         return out / count
+
+
+def _pad(feats_NC: torch.Tensor) -> torch.Tensor:
+    """(N+1, C): the features with a zero row at the shadow index."""
+    return torch.cat([feats_NC, feats_NC.new_zeros((1, feats_NC.shape[1]))], 0)
 
 
 class StackedGroupNorm(nn.Module):
@@ -165,18 +176,18 @@ class KPFCNNEncoder(nn.Module):
         before it) is stored and read back, so that training steps on the same scene input skip it (the stage-0
         geometry was ~half of the encoder's forward time at 80K Gaussians, BENCHMARKS.md). Same result."""
         p, nb, pl, ln, r = points, neighbors, pools, lengths, radii
-        c = {} if cache is None else cache
+        c = cache
 
-        def infl(key, conv, q, s_, n, rad):
-            if key not in c:
+        def infl(key, conv, q, s_, n, rad):  # None without a cache: each KPConv computes its own, chunk by chunk
+            if c is not None and key not in c:
                 c[key] = conv.influence(q, s_, n, rad)
-            return c[key]
+            return None if c is None else c[key]
 
         i0 = infl(("nb", 0), self.s1[0].conv, p[0], p[0], nb[0], r[0])
-        if "input" not in c:  # the encoder's input features are constant: so is the first layer's gathered input
+        if c is not None and "input" not in c:  # the input features are constant: so is the first gathered input
             with torch.no_grad():
                 c["input"] = self.s1[0].conv.gather(feats_NC, nb[0], i0)
-        x = self.s1[0](p[0], p[0], nb[0], feats_NC, r[0], ln[0], gathered=c["input"])
+        x = self.s1[0](p[0], p[0], nb[0], feats_NC, r[0], ln[0], gathered=None if c is None else c["input"])
         x = x1 = self.s1[1](p[0], p[0], nb[0], x, r[0], ln[0], ln[0], influence=i0)  # (N0, c1)
         for s, blocks in ((1, self.s2), (2, self.s3)):
             ip = infl(("pool", s), blocks[0].conv, p[s], p[s - 1], pl[s - 1], r[s - 1])
