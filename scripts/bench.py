@@ -2,7 +2,7 @@
 """The gsvisloc benchmark harness: run by hand, paste the printed markdown into BENCHMARKS.md.
 
     python3 scripts/bench.py prep-gs [--gaussians 1000000] [--repeat 3]
-    python3 scripts/bench.py train-step --scene DIR [--train-gaussians 80000]
+    python3 scripts/bench.py train-step --scene DIR [--train-gaussians 80000] [--variant KEY=VALUE ...]
     python3 scripts/bench.py all
 
 Each case prints a markdown section with the machine, what was measured and whether the target holds.
@@ -302,6 +302,9 @@ def main() -> None:
     ap.add_argument("--presets", default="cpu,paper", help="match case: which model presets")
     ap.add_argument("--scene", help="train-step case: the scene folder to train on")
     ap.add_argument("--train-gaussians", type=int, help="train-step case: Gaussians in (default: the cpu preset's)")
+    ap.add_argument("--variant", action="append", metavar="KEY=VALUE[,KEY=VALUE]",
+                    help="train-step case: also time the step with these settings (as `gsvisloc train --set` "
+                         "takes them); repeat for several")
     args = ap.parse_args()
     names = [n for n in sorted(CASES) if n != "train-step" or args.scene] if args.case == "all" else [args.case]
     print(f"Machine: {machine()}; {time.strftime('%Y-%m-%d')}\n")

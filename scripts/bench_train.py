@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import collections
 import os
+import sys
 import tempfile
 import time
 import warnings
+
+from pathlib import Path
 
 import numpy as np
 
@@ -30,10 +33,11 @@ def _wrap(obj, name: str, label: str, times: dict) -> None:
     setattr(obj, name, timed)
 
 
-def time_steps(scene: str, gaussians: int | None, steps: int, reuse: bool, run_dir: str
-               ) -> tuple[float, dict, int]:
+def time_steps(scene: str, gaussians: int | None, steps: int, reuse: bool, run_dir: str,
+               settings: tuple[dict, dict] = ({}, {})) -> tuple[float, dict, int]:
     """(median step seconds, {part: median seconds}, points in the scene input) over steps 3.. of epoch 0;
-    ``run_dir`` keeps the depth maps rendered for the ground truth, so that a second call does not redo them."""
+    ``run_dir`` keeps the depth maps rendered for the ground truth, so that a second call does not redo them.
+    ``settings``: (training, model) settings on top of the cpu preset's, as ``gsvisloc train --set`` takes."""
     import torch
 
     from stages.nets.config import preset
@@ -41,9 +45,10 @@ def time_steps(scene: str, gaussians: int | None, steps: int, reuse: bool, run_d
     from stages.training.loop import Trainer
 
     mcfg = preset("cpu") if gaussians is None else preset("cpu").with_(num_gaussians=gaussians)
+    mcfg = mcfg.with_(**settings[1])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tr = Trainer(TrainConfig.for_preset("cpu", minutes=30), [scene], run_dir, model_config=mcfg)
+        tr = Trainer(TrainConfig.for_preset("cpu", minutes=30, **settings[0]), [scene], run_dir, model_config=mcfg)
     m, times = tr.model, collections.defaultdict(list)
     if not reuse:
         m._geometry_cache = lambda scene_in, feats: {}  # a fresh cache at every call: nothing reused
@@ -77,18 +82,27 @@ def bench_train_step(args) -> str:
 
     if not args.scene:
         raise SystemExit("train-step needs --scene DIR (a scene folder as `gsvisloc train --scenes` takes)")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from gsvisloc_cli.cmd_train import _parse_settings
+
     steps = max(args.repeat, 3) + 2
     load0 = os.getloadavg()[0]
-    rows = {}
+    variants = [(v, _parse_settings(v.split(","))) for v in args.variant or []]
+    cols = [("scene geometry reused (training)", True, ({}, {}))] + [(f"`{v}`", True, st) for v, st in variants]
+    if not variants:
+        cols.append(("computed at every step", False, ({}, {})))
+    rows = []
     with tempfile.TemporaryDirectory() as run_dir:
-        for reuse in (True, False):
-            rows[reuse] = time_steps(args.scene, args.train_gaussians, steps, reuse, run_dir)
-    n = rows[True][2]
+        for _, reuse, st in cols:
+            rows.append(time_steps(args.scene, args.train_gaussians, steps, reuse, run_dir, st))
+    n = rows[0][2]
     out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch 4 at 320x240, "
-           f"{torch.get_num_threads()} threads (median of steps 3-{steps})", "",
-           "| part | seconds, scene geometry reused (training) | seconds, computed at every step |", "|---|---|---|"]
+           f"{torch.get_num_threads()} threads (median of steps 3-{steps}, seconds)", "",
+           "| part | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for key, label in PARTS:
-        out.append(f"| {label} | {rows[True][1].get(key, 0):.3f} | {rows[False][1].get(key, 0):.3f} |")
-    out.append(f"| **whole step** | **{rows[True][0]:.3f}** | **{rows[False][0]:.3f}** |")
+        out.append(f"| {label} | " + " | ".join(f"{r[1].get(key, 0):.3f}" for r in rows) + " |")
+    out.append("| **whole step** | " + " | ".join(f"**{r[0]:.3f}**" for r in rows) + " |")
+    if variants:
+        out.append("| vs the default | " + " | ".join(f"{r[0] / rows[0][0]:.2f}x" for r in rows) + " |")
     out += ["", f"1-minute load average before / after: {load0:.2f} / {os.getloadavg()[0]:.2f}."]
     return "\n".join(out)

@@ -118,3 +118,58 @@ def test_frame_augmentation_moves_scene_cameras_and_depths_together(tiny_synth, 
     assert aug.train_step(0, 0, update=False)["num_gt"] > 5
     va, vb = plain._scene_input(plain.train_scenes[0], 0, -1), aug._scene_input(s, 0, -1)
     np.testing.assert_array_equal(va.pyramid.points[0], vb.pyramid.points[0])
+
+
+def test_colour_transform_recolours_every_view_direction_as_the_image_map_does():
+    from stages.gaussians.random import random_gaussians
+    from stages.gaussians.transform import colour_transform
+    from stages.training.data import apply_colour
+
+    g = random_gaussians(40, 3, seed=3)
+    gain, bias, sat = 1.15, -0.07, 0.8
+    h = colour_transform(g, gain, bias, sat)
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(30, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    Y = sh_basis(d)  # (30, 16)
+    c = np.einsum("dk,nkc->ndc", Y, g.sh_NK3) + 0.5  # (N, D, 3): each Gaussian's colour in each direction
+    c2 = np.einsum("dk,nkc->ndc", Y, h.sh_NK3) + 0.5
+    lin = c * gain + bias
+    grey = lin.mean(-1, keepdims=True)
+    np.testing.assert_allclose(c2, grey + sat * (lin - grey), atol=1e-5)
+    inside = (c2 > 0) & (c2 < 1)  # where the image map does not clip, it is the same map
+    assert inside.mean() > 0.3
+    np.testing.assert_allclose(apply_colour(c, (gain, bias, sat))[inside], c2[inside], atol=1e-5)
+    np.testing.assert_array_equal(h.means_N3, g.means_N3)
+    assert not np.allclose(h.sh_NK3, g.sh_NK3)
+
+
+def test_colour_augmentation_recolours_a_scene_and_its_images_together(tiny_synth, tmp_path):
+    from conftest import TINY
+    from stages.train import TrainConfig, Trainer
+    from stages.training.data import apply_colour, load_view, rng_for
+
+    def trainer(p, run):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return Trainer(TrainConfig(epochs=1, colour_aug=p), [tiny_synth], tmp_path / run, model_config=TINY)
+
+    plain, aug = trainer(0.0, "a"), trainer(1.0, "b")
+    colour = aug._colour(0, 0)
+    assert colour is not None and plain._colour(0, 0) is None and aug._colour(0, -1) is None
+    assert colour == aug._colour(0, 0) and colour != aug._colour(0, 1)  # one per scene and epoch
+    gain, bias, sat = colour
+    assert 0.8 <= gain <= 1.2 and -0.1 <= bias <= 0.1 and 0.8 <= sat <= 1.2
+    pa, pb = plain._scene_input(plain.train_scenes[0], 0, 0), aug._scene_input(aug.train_scenes[0], 0, 0)
+    np.testing.assert_array_equal(pa.pyramid.points[0], pb.pyramid.points[0])  # the same Gaussians, recoloured
+    ca, cb = pa.features_NF[:, 2:5] / 2 + 0.5, pb.features_NF[:, 2:5] / 2 + 0.5  # DC colours
+    lin = ca * gain + bias
+    grey = lin.mean(1, keepdims=True)
+    np.testing.assert_allclose(cb, grey + sat * (lin - grey), atol=1e-4)
+    view = aug.train_scenes[0].data.train[0]
+    img0, _ = load_view(plain.cfg, view, aug.net_wh, None)
+    img, _ = load_view(aug.cfg, view, aug.net_wh, rng_for(0, 0, 0, 7), colour)
+    np.testing.assert_allclose(img, apply_colour(img0, colour), atol=1e-6)
+    assert aug.train_step(0, 0, update=False)["num_gt"] > 5
+    va = aug._scene_input(aug.train_scenes[0], 0, -1)  # validation: the scene's own colours
+    np.testing.assert_array_equal(va.features_NF, plain._scene_input(plain.train_scenes[0], 0, -1).features_NF)

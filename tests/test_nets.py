@@ -295,6 +295,29 @@ def test_attention_backends_agree_in_shape_and_linear_is_exact_formula():
     assert a.shape == (1, 15, 16) and b.shape == (1, 9, 16)
 
 
+def test_mixed_attention_is_linear_in_the_self_layers_and_softmax_in_the_cross_layers():
+    torch.manual_seed(0)
+    img, pts = torch.randn(2, 15, 16), torch.randn(2, 9, 16)
+    mixed = Aligner(16, 2, 2, "mixed", shared=False)
+    assert [layer.backend for layer in mixed.layers] == ["linear", "full", "linear", "full"]
+    outs = {}
+    for backend in ("linear", "full"):
+        other = Aligner(16, 2, 2, backend, shared=False)
+        other.load_state_dict(mixed.state_dict())
+        outs[backend] = other(img, pts)
+    a, b = img, pts  # by hand: each layer with the attention its parity asks for
+    for i, (layer, layer3d) in enumerate(zip(mixed.layers, mixed.layers3d)):
+        src_a, src_b = (a, b) if i % 2 == 0 else (b, a)
+        a, b = layer(a, src_a), layer3d(b, src_b)
+    got = mixed(img, pts)
+    torch.testing.assert_close(got[0], a)
+    torch.testing.assert_close(got[1], b)
+    for backend in ("linear", "full"):  # and it is neither of the uniform backends
+        assert not torch.allclose(got[0], outs[backend][0], atol=1e-4)
+    with pytest.raises(ValueError, match="attention backend"):
+        Aligner(16, 2, 1, "sparse")
+    assert ModelConfig(attn_backend="mixed").attn_backend == "mixed"
+
 
 def test_aligner_with_separate_weights_gives_the_scene_stream_its_own_layers():
     torch.manual_seed(0)
@@ -347,6 +370,47 @@ def test_gaussian_features_normalised():
     # scaling the scene (and its voxel) leaves the features unchanged: unit-free
     g.scales_N3 *= 10
     np.testing.assert_allclose(gaussian_features(g, voxel0=0.2), f, atol=1e-5)
+
+
+def test_invariant_features_describe_the_gaussian_not_its_quaternion():
+    from stages.geometry.poses import rotmat_from_wxyz, wxyz_from_rotmat
+    from stages.nets.model import IN_DIMS
+
+    g = random_gaussians(500, 3, seed=4)
+    g.scales_N3[:, 2] = g.scales_N3[:, :2].min(1) * 0.05  # flat: the third axis is the normal
+    f = gaussian_features(g, voxel0=0.02, kind="invariant")
+    assert f.shape == (500, IN_DIMS["invariant"]) and np.all(f[:, 0] == 1)
+    R = rotmat_from_wxyz(g.quats_N4)
+    n = R[:, :, 2]
+    np.testing.assert_allclose(f[:, 8:11], n ** 2, atol=1e-5)  # the normal's product, whatever its sign
+    np.testing.assert_allclose(f[:, 11], np.sqrt(2) * n[:, 0] * n[:, 1], atol=1e-5)
+    # the same Gaussians written down otherwise: negated quaternions, the axes reordered (scales with them),
+    # and a turn about the normal of those that are round in their plane
+    h = random_gaussians(500, 3, seed=4)
+    h.scales_N3[:] = g.scales_N3[:, [2, 0, 1]]
+    M = np.eye(3)[:, [2, 0, 1]]  # new axis i = old axis [2, 0, 1][i] (a cyclic order: still a rotation)
+    quats = lambda Rs: np.array([wxyz_from_rotmat(r) for r in Rs], np.float32)  # noqa: E731
+    h.quats_N4[:] = -quats(R @ M)
+    round_ = np.arange(250)
+    h.scales_N3[round_, 1:] = h.scales_N3[round_, 1:].mean(1, keepdims=True)
+    g.scales_N3[round_, :2] = h.scales_N3[round_, 1:]
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    turn = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])  # about the old third axis (the normal)
+    Rr = R.copy()
+    Rr[round_] = R[round_] @ turn
+    h.quats_N4[round_] = quats(Rr[round_] @ M)
+    np.testing.assert_allclose(gaussian_features(h, 0.02, "invariant"), gaussian_features(g, 0.02, "invariant"),
+                               atol=1e-4)
+    assert not np.allclose(gaussian_features(h, 0.02), gaussian_features(g, 0.02), atol=1e-2)  # raw: they differ
+    with pytest.raises(ValueError, match="scene_features"):
+        ModelConfig(scene_features="sorted")
+    cfg = small(preset("cpu")).with_(scene_features="invariant")
+    net = make(cfg)
+    sc = prepare_scene(random_gaussians(3000, 2, seed=1), cfg)
+    assert sc.features_NF.shape[1] == IN_DIMS["invariant"]
+    with torch.no_grad():
+        Q, F, _ = net.encode_scene(sc)
+    assert F.shape == (len(sc.pyramid.points[-1]), cfg.coarse_dim) and torch.isfinite(F).all()
 
 
 def test_weights_round_trip_and_mismatch(tmp_path):

@@ -75,6 +75,21 @@ def transform_camera_pose(cam_from_world_34: np.ndarray, scale: float, R_33: np.
     return np.c_[Rn, scale * tc - Rn @ np.asarray(t_3, np.float64)]
 
 
+def colour_transform(g: Gaussians, gain: float, bias: float, saturation: float) -> Gaussians:
+    """The scene with every rendered colour c (each view direction's) mapped to gain * S c + bias, S the
+    saturation about the grey mean of the channels, S c = grey + saturation * (c - grey): what
+    ``stages.training.data.apply_colour`` does to an image, so that a scene and its views can be recoloured
+    together. Exact for the SH colour before the rasterizer's clamping: the map is affine in the colour and the
+    colour is linear in the coefficients (DC carries the offset 0.5)."""
+    S = saturation * np.eye(3) + (1.0 - saturation) / 3.0 * np.ones((3, 3))
+    M = (gain * S).astype(np.float32)
+    sh = g.sh_NK3 @ M.T  # (N, K, 3): every coefficient's colour through the linear part
+    sh[:, 0] += np.float32((gain * 0.5 + bias - 0.5) / SH_C0)  # the offset: S keeps grey, so S 0.5 = 0.5
+    return Gaussians(g.means_N3.copy(), g.quats_N4.copy(), g.scales_N3.copy(), g.opacities_N.copy(),
+                     sh.astype(np.float32), None if g.normals_N3 is None else g.normals_N3.copy(),
+                     g.source_index_N.copy())
+
+
 def random_similarity(rng: np.random.Generator, max_log2_scale: float = 1.0) -> tuple[float, np.ndarray, np.ndarray]:
     """A uniformly random rotation, a log-uniform scale in [2^-m, 2^m] and no translation (the network sees
     coordinates relative to the scene's own centre)."""

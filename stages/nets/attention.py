@@ -80,16 +80,31 @@ class AttentionLayer(nn.Module):
         return x_BLC + self.norm2(self.mlp(torch.cat([x_BLC, msg], -1)))
 
 
+BACKENDS = ("full", "linear", "mixed")
+
+
+def layer_backend(backend: str, i: int) -> str:
+    """The attention of the aligner's layer i (even: self, odd: cross) under ``backend``: full (softmax, SDPA)
+    or linear everywhere, or mixed: linear in the self layers, softmax in the cross layers, where a token must
+    pick its counterparts in the other stream by content (elu + 1 attention averages over them)."""
+    if backend == "mixed":
+        return "full" if i % 2 else "linear"
+    return backend
+
+
 class Aligner(nn.Module):
     """``pairs`` x (self, cross) layers over image tokens (B, L, C) and scene tokens (B, S, C). With
     ``shared`` (the first design) both streams go through the same layers; otherwise the scene stream has its
-    own (``layers3d``), as the image and the point cloud are different things to describe."""
+    own (``layers3d``), as the image and the point cloud are different things to describe. ``backend``: see
+    :func:`layer_backend`."""
 
     def __init__(self, dim: int, heads: int, pairs: int, backend: str, shared: bool = True):
         super().__init__()
-        self.layers = nn.ModuleList(AttentionLayer(dim, heads, backend) for _ in range(2 * pairs))
-        self.layers3d = None if shared else nn.ModuleList(AttentionLayer(dim, heads, backend)
-                                                           for _ in range(2 * pairs))
+        if backend not in BACKENDS:
+            raise ValueError(f"attention backend {backend!r}: expected one of {', '.join(BACKENDS)}")
+        kinds = [layer_backend(backend, i) for i in range(2 * pairs)]
+        self.layers = nn.ModuleList(AttentionLayer(dim, heads, k) for k in kinds)
+        self.layers3d = None if shared else nn.ModuleList(AttentionLayer(dim, heads, k) for k in kinds)
 
     def forward(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         for i, (layer, layer3d) in enumerate(zip(self.layers, self.layers3d or self.layers)):

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, fields, replace
 SCENE_ENCODERS = ("kpconv", "linear")
 # fields left out of a model's JSON at their defaults (the full model, the first design), so that its JSON and
 # the artifacts' recorded config are what they were before the field existed
-OMITTED_AT_DEFAULT = ("scene_encoder", "align", "fine_level", "attn_shared", "fine_readout")
+OMITTED_AT_DEFAULT = ("scene_encoder", "align", "fine_level", "attn_shared", "fine_readout", "scene_features")
 
 
 @dataclass(frozen=True)
@@ -21,6 +21,8 @@ class ModelConfig:
     fine_dim: int = 128     # C_f
     # scene side
     num_gaussians: int = 100_000  # after the opacity filter, uniformly subsampled
+    scene_features: str = "raw"   # each Gaussian's encoder input: raw (its SH, quaternion and scales as stored,
+    #                               57) | invariant (DC colour, sorted scales, the normal's outer product, 14)
     min_opacity: float = 0.9
     kp_dims: tuple[int, int, int] = (128, 256, 512)
     kp_groups: int = 32
@@ -30,7 +32,7 @@ class ModelConfig:
     # alignment and matching
     attn_heads: int = 8
     attn_pairs: int = 4      # (self, cross) pairs
-    attn_backend: str = "full"  # full (SDPA) | linear
+    attn_backend: str = "full"  # full (SDPA) | linear | mixed (linear self layers, SDPA cross layers)
     attn_shared: bool = True    # one set of attention weights for the image and the scene stream (the first
     #                             design) | False: each stream its own
     temperature: float = 0.1
@@ -56,10 +58,11 @@ class ModelConfig:
     def __post_init__(self):
         if self.scene_encoder not in SCENE_ENCODERS:
             raise ValueError(f"scene_encoder {self.scene_encoder!r}: expected one of {', '.join(SCENE_ENCODERS)}")
-        if self.attn_backend not in ("full", "linear"):
-            raise ValueError(f"attn_backend {self.attn_backend!r}: expected 'full' or 'linear'")
+        if self.attn_backend not in ("full", "linear", "mixed"):
+            raise ValueError(f"attn_backend {self.attn_backend!r}: expected 'full', 'linear' or 'mixed'")
         for k, ok in (("anchor", ("centroid", "gaussian")), ("fine_query", ("coarse", "anchor")),
-                      ("window_origin", ("corner", "centre")), ("fine_readout", ("mean", "peak"))):
+                      ("window_origin", ("corner", "centre")), ("fine_readout", ("mean", "peak")),
+                      ("scene_features", ("raw", "invariant"))):
             if getattr(self, k) not in ok:
                 raise ValueError(f"{k} {getattr(self, k)!r}: expected one of {', '.join(ok)}")
         if self.fine_query == "anchor" and self.anchor != "gaussian":

@@ -41,16 +41,24 @@ from .matching import CoarseMatching, FineMatching
 from .pointops import Pyramid, build_pyramid, voxel_for_count
 
 IN_DIM = 1 + 1 + 48 + 4 + 3  # constant, opacity, SH (degree 3, zero-padded), quaternion, log-scale
+# the encoder's input width per ModelConfig.scene_features ("invariant": constant, opacity, DC colour, sorted
+# log-scales, the normal's outer product)
+IN_DIMS = {"raw": IN_DIM, "invariant": 1 + 1 + 3 + 3 + 6}
 CELL = 8  # coarse stride
 CELL_VARIANCE = CELL ** 2 / 12.0  # per-axis variance of a point uniform in a coarse cell (image pixels^2)
 
 
-def gaussian_features(g: Gaussians, voxel0: float) -> np.ndarray:
+def gaussian_features(g: Gaussians, voxel0: float, kind: str = "raw") -> np.ndarray:
     """(N, 57) float32 encoder input; each group scaled to about unit range so that none dominates.
 
     constant 1 | 2 * (opacity - 0.5) | 2 * (DC colour - 0.5) (3) and 2 * SH_C0 * higher SH (45), zero-padded
     to degree 3 | unit quaternion with w >= 0 (4) | log(scale / voxel0) / 2 (3, unit-free).
+    ``kind="invariant"``: :func:`invariant_features` (N, 14) instead.
     """
+    if kind == "invariant":
+        return invariant_features(g, voxel0)
+    if kind != "raw":
+        raise ValueError(f"scene features {kind!r}: expected one of {', '.join(IN_DIMS)}")
     n, k = len(g), g.sh_NK3.shape[1]
     sh = np.zeros((n, 16, 3), np.float32)
     sh[:, 0] = 2.0 * (SH_C0 * g.sh_NK3[:, 0] + 0.5 - 0.5)
@@ -58,6 +66,31 @@ def gaussian_features(g: Gaussians, voxel0: float) -> np.ndarray:
     q = g.quats_N4 * np.where(g.quats_N4[:, :1] < 0, -1.0, 1.0).astype(np.float32)
     log_s = np.log(np.maximum(g.scales_N3, 1e-12) / voxel0) / 2.0
     return np.concatenate([np.ones((n, 1)), 2.0 * (g.opacities_N[:, None] - 0.5), sh.reshape(n, 48), q, log_s],
+                          1).astype(np.float32)
+
+
+def invariant_features(g: Gaussians, voxel0: float) -> np.ndarray:
+    """(N, 14) float32 encoder input that describes each Gaussian's shape and colour, not how it is written down.
+
+    constant 1 | 2 * (opacity - 0.5) | 2 * (DC colour - 0.5) (3: the view-independent colour; the higher SH
+    bands are directions in the world's axes) | log(scale / voxel0) / 2 sorted ascending (3: no axis order) |
+    the outer product n n^T of the unit normal n, the axis of the smallest scale (xx, yy, zz, and sqrt(2) times
+    xy, xz, yz: the same for n and -n). The quaternion is left out: a Gaussian has 8 or more quaternions (the
+    sign, the order of its axes), and a flat one any rotation about its normal. The normal's product still turns
+    with the scene's frame (as the KPConv kernel's axes do not): frame augmentation teaches the rest.
+    """
+    from ..geometry.poses import rotmat_from_wxyz
+
+    n = len(g)
+    dc = 2.0 * SH_C0 * g.sh_NK3[:, 0]
+    order = np.argsort(g.scales_N3, axis=1)
+    log_s = np.log(np.maximum(np.take_along_axis(g.scales_N3, order, 1), 1e-12) / voxel0) / 2.0
+    R = rotmat_from_wxyz(g.quats_N4)  # (N, 3, 3): column i is the direction of scale i
+    nrm = np.take_along_axis(R, order[:, None, :1], 2)[:, :, 0]  # (N, 3)
+    x, y, z = nrm.T
+    r2 = np.sqrt(2.0)
+    nn = np.stack([x * x, y * y, z * z, r2 * x * y, r2 * x * z, r2 * y * z], 1)
+    return np.concatenate([np.ones((n, 1)), 2.0 * (g.opacities_N[:, None] - 0.5), dc, log_s, nn],
                           1).astype(np.float32)
 
 
@@ -114,7 +147,7 @@ def prepare_scene(g: Gaussians, cfg: ModelConfig, seed: int = 0) -> SceneInput:
         from scipy.spatial import cKDTree
 
         anchors = cKDTree(pyr.points[0]).query(pyr.points[-1], k=1)[1].astype(np.int64)
-    return SceneInput(gaussian_features(g, pyr.voxels[0]), pyr, ((lo + hi) / 2).astype(np.float32), extent, ids,
+    return SceneInput(gaussian_features(g, pyr.voxels[0], cfg.scene_features), pyr, ((lo + hi) / 2).astype(np.float32), extent, ids,
                       anchors)
 
 
@@ -129,10 +162,10 @@ class GSVisLoc(nn.Module):
         self.point_pe: PointEncoding | None = None
         self.aligner: Aligner | None = None
         if cfg.scene_encoder == "kpconv":
-            self.scene_encoder = KPFCNNEncoder(IN_DIM, cfg.kp_dims, cfg.kp_groups)
+            self.scene_encoder = KPFCNNEncoder(IN_DIMS[cfg.scene_features], cfg.kp_dims, cfg.kp_groups)
             self.scene_proj = nn.Linear(cfg.kp_dims[-1], cfg.coarse_dim)
         else:  # ablation: a single linear layer from a Gaussian's features to C_c
-            self.scene_encoder = nn.Linear(IN_DIM, cfg.coarse_dim)
+            self.scene_encoder = nn.Linear(IN_DIMS[cfg.scene_features], cfg.coarse_dim)
         if cfg.align:
             self.point_pe = PointEncoding(cfg.coarse_dim, fourier=cfg.pe_bands)
             self.aligner = Aligner(cfg.coarse_dim, cfg.attn_heads, cfg.attn_pairs, cfg.attn_backend,

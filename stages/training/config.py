@@ -53,6 +53,10 @@ class TrainConfig:
     #                              random frame (uniform rotation, scale 2^U(-frame_scale, frame_scale)): a
     #                              scene's world frame is arbitrary, so a cross-scene model must not learn it
     frame_scale: float = 1.0
+    colour_aug: float = 0.0      # probability, per scene and epoch, that the scene's Gaussians and all its
+    #                              training images get one colour change together (gain, bias, saturation of
+    #                              strength colour_jitter) instead of each image its own jitter: colour is
+    #                              then a cue shared by both sides, not a constant of the scene to learn
     coarse_target: str = "soft"  # exact: -log S at the point's cell (the paper) | soft: cross-entropy with a
     #                              Gaussian target over the 3 x 3 cells around it (neighbours are not strangers)
     soft_sigma: float = 4.0      # its standard deviation, network pixels (half a coarse cell)
@@ -91,6 +95,8 @@ class TrainConfig:
             raise InputError(f"--schedule {self.schedule!r}: expected constant or cosine")
         if not 0.0 <= self.frame_aug <= 1.0 or self.frame_scale < 0:
             raise InputError("frame_aug must be in [0, 1] and frame_scale not negative")
+        if not 0.0 <= self.colour_aug <= 1.0:
+            raise InputError(f"colour_aug {self.colour_aug} must be in [0, 1]")
         if not 0.0 <= self.augment <= 1.0 or self.aug_zoom < 1.0:
             raise InputError("--augment must be in [0, 1] and the zoom at least 1")
         if self.amp not in (None, "bf16"):

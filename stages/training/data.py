@@ -112,22 +112,39 @@ def warp_image(rgb_HW3: np.ndarray, A: np.ndarray, net_wh: tuple[int, int]) -> n
     return out.astype(np.float32) / 255.0
 
 
-def colour_jitter(img: np.ndarray, j: float, rng: np.random.Generator) -> np.ndarray:
-    img = img * rng.uniform(1 - j, 1 + j) + rng.uniform(-j / 2, j / 2)  # contrast, brightness
+def draw_colour(j: float, rng: np.random.Generator) -> tuple[float, float, float]:
+    """A random (gain, bias, saturation) of strength j: gain and saturation in [1 - j, 1 + j], bias in
+    [-j / 2, j / 2]."""
+    gain, bias = rng.uniform(1 - j, 1 + j), rng.uniform(-j / 2, j / 2)
+    return float(gain), float(bias), float(rng.uniform(1 - j, 1 + j))
+
+
+def apply_colour(img: np.ndarray, colour: tuple[float, float, float]) -> np.ndarray:
+    """gain * img + bias, then the saturation about each pixel's grey mean, clipped to [0, 1] (the scene's
+    counterpart: stages.gaussians.transform.colour_transform)."""
+    gain, bias, sat = colour
+    img = img * gain + bias  # contrast, brightness
     grey = img.mean(2, keepdims=True)
-    img = grey + (img - grey) * rng.uniform(1 - j, 1 + j)  # saturation
-    return np.clip(img, 0, 1)
+    return np.clip(grey + (img - grey) * sat, 0, 1)  # saturation
 
 
-def load_view(cfg: TrainConfig, view, net_wh: tuple[int, int], rng: np.random.Generator | None):
+def colour_jitter(img: np.ndarray, j: float, rng: np.random.Generator) -> np.ndarray:
+    return apply_colour(img, draw_colour(j, rng))
+
+
+def load_view(cfg: TrainConfig, view, net_wh: tuple[int, int], rng: np.random.Generator | None,
+              colour: tuple[float, float, float] | None = None):
     """-> (network image (H, W, 3) float32, 2 x 3 affine original -> network pixels). ``rng=None``: no
-    augmentation (validation)."""
+    augmentation (validation). ``colour``: this (gain, bias, saturation) instead of a random jitter (the
+    scene's own colour augmentation of the epoch, applied to its Gaussians too)."""
     from ..images import read_rgb
 
     rgb = read_rgb(view.image_path)
     A = augment_affine(cfg, (rgb.shape[1], rgb.shape[0]), net_wh, rng)
     img = warp_image(rgb, A, net_wh)
-    if rng is not None and cfg.colour_jitter > 0:
+    if rng is not None and colour is not None:
+        img = apply_colour(img, colour)
+    elif rng is not None and cfg.colour_jitter > 0:
         img = colour_jitter(img, cfg.colour_jitter, rng)
     return img, A
 

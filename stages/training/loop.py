@@ -127,6 +127,16 @@ class Trainer:
         rng = rng_for(self.cfg.seed, epoch, si, 13)
         return random_similarity(rng, self.cfg.frame_scale) if rng.uniform() < self.cfg.frame_aug else None
 
+    def _colour(self, si: int, epoch: int):
+        """The epoch's colour augmentation of scene si, shared by its Gaussians and its images: (gain, bias,
+        saturation), or None (each image its own jitter; validation, epoch -1, none)."""
+        if epoch < 0 or self.cfg.colour_aug <= 0:
+            return None
+        from .data import draw_colour
+
+        rng = rng_for(self.cfg.seed, epoch, si, 17)
+        return draw_colour(self.cfg.colour_jitter, rng) if rng.uniform() < self.cfg.colour_aug else None
+
     def _scene_input(self, s, si: int, epoch: int):
         from ..nets.model import prepare_scene
 
@@ -137,6 +147,11 @@ class Trainer:
                 from ..gaussians.transform import transform_gaussians
 
                 g = transform_gaussians(g, *frame)
+            colour = self._colour(si, epoch)
+            if colour is not None:
+                from ..gaussians.transform import colour_transform
+
+                g = colour_transform(g, *colour)
             s.prepared = {epoch: prepare_scene(g, self.mcfg, seed=seed)}
         return s.prepared[epoch]
 
@@ -221,9 +236,10 @@ class Trainer:
         voxel = scene_in.pyramid.voxels[-1]
         imgs, gb, gi, gj, gxy, fsel, fcell = [], [], [], [], [], [], []
         train_fine = cfg.fine and mcfg.fine_level
+        colour = self._colour(si, epoch)
         for b, (_, vi) in enumerate(picks):
             view = s.data.train[vi]
-            img, A = load_view(cfg, view, self.net_wh, rng)
+            img, A = load_view(cfg, view, self.net_wh, rng, colour)
             imgs.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))
             cam_from_world, depth = self._view_geometry(s, si, epoch, view)
             gt = gt_matches(q_np, cam_from_world, view.camera, self.net_wh, depth, cfg.rel_tol,
