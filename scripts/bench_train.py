@@ -11,7 +11,6 @@ import sys
 import tempfile
 import time
 import warnings
-
 from pathlib import Path
 
 import numpy as np

@@ -147,8 +147,8 @@ def prepare_scene(g: Gaussians, cfg: ModelConfig, seed: int = 0) -> SceneInput:
         from scipy.spatial import cKDTree
 
         anchors = cKDTree(pyr.points[0]).query(pyr.points[-1], k=1)[1].astype(np.int64)
-    return SceneInput(gaussian_features(g, pyr.voxels[0], cfg.scene_features), pyr, ((lo + hi) / 2).astype(np.float32), extent, ids,
-                      anchors)
+    return SceneInput(gaussian_features(g, pyr.voxels[0], cfg.scene_features), pyr,
+                      ((lo + hi) / 2).astype(np.float32), extent, ids, anchors)
 
 
 class GSVisLoc(nn.Module):
