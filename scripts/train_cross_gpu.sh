@@ -11,8 +11,9 @@
 #   machine lacks: pycolmap, plyfile, blake3; installed with --no-index into WORK/site), ROOMS, OBJECTS, VIEWS,
 #   GAUSSIANS (the scene set, scripts/cross_scenes.sh; defaults 240, 100, 16, 60000), BATCH (default 8),
 #   DEVICE (default cuda; cpu for the test of the first steps), INIT (default demo_room: the run takes its
-#   architecture, the shipped one), PRESET (default cpu: the training recipe), EXTRA (more `gsvisloc train`
-#   flags).
+#   architecture, the shipped one; `none`: random weights in the preset's architecture, which model settings in
+#   EXTRA may change, e.g. --set scene_features=invariant), PRESET (default cpu: the training recipe), EXTRA
+#   (more `gsvisloc train` flags, e.g. --set colour_aug=1 --set attn_backend=mixed).
 # Nothing here reaches a network: a machine without the packages needs WHEELS (`pip download pycolmap plyfile
 # blake3 --no-deps -d wheels` on a machine with the same Python).
 set -euo pipefail
@@ -35,10 +36,12 @@ ROOMS=${ROOMS:-240} OBJECTS=${OBJECTS:-100} VIEWS=${VIEWS:-16} GAUSSIANS=${GAUSS
 echo "scenes made in $(( $(date +%s) - t0 )) s" | tee "$out/train.log"
 args=()
 for s in "$work"/cross/train/*; do args+=(--scenes "$s"); done
+init=${INIT:-demo_room}
+[ "$init" = none ] || args+=(--init-from "$init")
 # shellcheck disable=SC2086
 $GSVISLOC train "${args[@]}" --test-scenes "$work/cross/val/room41" --test-scenes "$work/cross/val/object51" \
   --mode cross --preset "${PRESET:-cpu}" -o "$work/run" --minutes "$minutes" --batch-size "${BATCH:-8}" \
-  --device "${DEVICE:-cuda}" --init-from "${INIT:-demo_room}" --set frame_aug=1.0 --set amp=bf16 \
+  --device "${DEVICE:-cuda}" --set frame_aug=1.0 --set amp=bf16 \
   ${EXTRA:-} 2>&1 | tee -a "$out/train.log"
 split -b 15M -d "$work/run/last.safetensors" "$out/model.safetensors.part"
 cp "$work/run/last.json" "$out/model.json"

@@ -529,10 +529,12 @@ def test_bf16_autocast_step_matches_float32(tiny_synth, tmp_path):
         TrainConfig(amp="fp8")
 
 
-def test_train_cross_gpu_script_first_steps_on_cpu(tmp_path):
+@pytest.mark.parametrize("init", ["demo_room", "none"])
+def test_train_cross_gpu_script_first_steps_on_cpu(tmp_path, init):
     """scripts/train_cross_gpu.sh end to end at a tiny size on the CPU: it makes its scenes in parallel, takes one
-    cross-mode bf16 step from the demo room's model (the shipped architecture) and leaves the weights under OUT in
-    pieces that join back into a loadable model."""
+    cross-mode bf16 step from the demo room's model (the shipped architecture), or with INIT=none from random
+    weights with issue 14's settings in EXTRA, and leaves the weights under OUT in pieces that join back into a
+    loadable model."""
     import json
     import os
     import subprocess
@@ -542,7 +544,9 @@ def test_train_cross_gpu_script_first_steps_on_cpu(tmp_path):
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "out"
     env = dict(os.environ, WORK=str(tmp_path / "work"), ROOMS="2", OBJECTS="1", VIEWS="4", GAUSSIANS="3000",
-               VAL_TRAIN="2", VAL_VIEWS="2", VAL_GAUSSIANS="3000", BATCH="2", DEVICE="cpu")
+               VAL_TRAIN="2", VAL_VIEWS="2", VAL_GAUSSIANS="3000", BATCH="2", DEVICE="cpu", INIT=init)
+    if init == "none":
+        env["EXTRA"] = "--set scene_features=invariant --set attn_backend=mixed --set colour_aug=1"
     r = subprocess.run(["bash", str(root / "scripts" / "train_cross_gpu.sh"), str(out), "0"], cwd=root, env=env,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
@@ -558,3 +562,5 @@ def test_train_cross_gpu_script_first_steps_on_cpu(tmp_path):
     assert meta["train"]["global_step"] == 1 and meta["train"]["config"]["amp"] == "bf16"
     assert meta["train"]["config"]["mode"] == "cross" and meta["train"]["config"]["frame_aug"] == 1.0
     assert model.cfg.name == "cpu"
+    settings = (model.cfg.scene_features, model.cfg.attn_backend, meta["train"]["config"]["colour_aug"])
+    assert settings == (("invariant", "mixed", 1.0) if init == "none" else ("raw", "linear", 0.0))
