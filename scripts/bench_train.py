@@ -7,11 +7,9 @@ from __future__ import annotations
 
 import collections
 import os
-import sys
 import tempfile
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 
@@ -81,7 +79,6 @@ def bench_train_step(args) -> str:
 
     if not args.scene:
         raise SystemExit("train-step needs --scene DIR (a scene folder as `gsvisloc train --scenes` takes)")
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from gsvisloc_cli.cmd_train import _parse_settings
 
     steps = max(args.repeat, 3) + 2

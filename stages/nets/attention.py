@@ -7,6 +7,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .config import ATTN_BACKENDS
+
 
 def sine_encoding_2d(dim: int, h: int, w: int, device=None) -> torch.Tensor:
     """LoFTR's 2D sine positional encoding for an h x w grid: (dim, h, w); dim a multiple of 4."""
@@ -80,9 +82,6 @@ class AttentionLayer(nn.Module):
         return x_BLC + self.norm2(self.mlp(torch.cat([x_BLC, msg], -1)))
 
 
-BACKENDS = ("full", "linear", "mixed")
-
-
 def layer_backend(backend: str, i: int) -> str:
     """The attention of the aligner's layer i (even: self, odd: cross) under ``backend``: full (softmax, SDPA)
     or linear everywhere, or mixed: linear in the self layers, softmax in the cross layers, where a token must
@@ -100,8 +99,8 @@ class Aligner(nn.Module):
 
     def __init__(self, dim: int, heads: int, pairs: int, backend: str, shared: bool = True):
         super().__init__()
-        if backend not in BACKENDS:
-            raise ValueError(f"attention backend {backend!r}: expected one of {', '.join(BACKENDS)}")
+        if backend not in ATTN_BACKENDS:
+            raise ValueError(f"attention backend {backend!r}: expected one of {', '.join(ATTN_BACKENDS)}")
         kinds = [layer_backend(backend, i) for i in range(2 * pairs)]
         self.layers = nn.ModuleList(AttentionLayer(dim, heads, k) for k in kinds)
         self.layers3d = None if shared else nn.ModuleList(AttentionLayer(dim, heads, k) for k in kinds)

@@ -5,6 +5,7 @@ import json
 from dataclasses import asdict, dataclass, fields, replace
 
 SCENE_ENCODERS = ("kpconv", "linear")
+ATTN_BACKENDS = ("full", "linear", "mixed")  # stages.nets.attention.layer_backend says what each does
 # fields left out of a model's JSON at their defaults (the full model, the first design), so that its JSON and
 # the artifacts' recorded config are what they were before the field existed
 OMITTED_AT_DEFAULT = ("scene_encoder", "align", "fine_level", "attn_shared", "fine_readout", "scene_features")
@@ -58,8 +59,8 @@ class ModelConfig:
     def __post_init__(self):
         if self.scene_encoder not in SCENE_ENCODERS:
             raise ValueError(f"scene_encoder {self.scene_encoder!r}: expected one of {', '.join(SCENE_ENCODERS)}")
-        if self.attn_backend not in ("full", "linear", "mixed"):
-            raise ValueError(f"attn_backend {self.attn_backend!r}: expected 'full', 'linear' or 'mixed'")
+        if self.attn_backend not in ATTN_BACKENDS:
+            raise ValueError(f"attn_backend {self.attn_backend!r}: expected one of {', '.join(ATTN_BACKENDS)}")
         for k, ok in (("anchor", ("centroid", "gaussian")), ("fine_query", ("coarse", "anchor")),
                       ("window_origin", ("corner", "centre")), ("fine_readout", ("mean", "peak")),
                       ("scene_features", ("raw", "invariant"))):

@@ -128,9 +128,6 @@ def apply_colour(img: np.ndarray, colour: tuple[float, float, float]) -> np.ndar
     return np.clip(grey + (img - grey) * sat, 0, 1)  # saturation
 
 
-def colour_jitter(img: np.ndarray, j: float, rng: np.random.Generator) -> np.ndarray:
-    return apply_colour(img, draw_colour(j, rng))
-
 
 def load_view(cfg: TrainConfig, view, net_wh: tuple[int, int], rng: np.random.Generator | None,
               colour: tuple[float, float, float] | None = None):
@@ -142,10 +139,10 @@ def load_view(cfg: TrainConfig, view, net_wh: tuple[int, int], rng: np.random.Ge
     rgb = read_rgb(view.image_path)
     A = augment_affine(cfg, (rgb.shape[1], rgb.shape[0]), net_wh, rng)
     img = warp_image(rgb, A, net_wh)
+    if rng is not None and colour is None and cfg.colour_jitter > 0:
+        colour = draw_colour(cfg.colour_jitter, rng)  # this view's own jitter
     if rng is not None and colour is not None:
         img = apply_colour(img, colour)
-    elif rng is not None and cfg.colour_jitter > 0:
-        img = colour_jitter(img, cfg.colour_jitter, rng)
     return img, A
 
 
