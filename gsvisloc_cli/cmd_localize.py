@@ -6,8 +6,8 @@ from typing import List, Optional
 
 import typer
 
-from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size,
-                  query_set)
+from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, SceneSamplesOpt, app, guarded,
+                  parse_image_size, query_set)
 from .weights import resolve_model
 
 
@@ -36,6 +36,7 @@ def localize_cmd(
     viz: Optional[Path] = typer.Option(None, "--viz", help="Write per-query pictures (see refine --viz)."),
     oracle_matches: bool = typer.Option(False, "--oracle-matches", help="Matches made from the --gt poses instead "
                                         "of the network (checks the rest of the chain; needs no model)."),
+    scene_samples: int = SceneSamplesOpt,
     max_image_pixels: int = MaxPixelsOpt,
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
     debug: bool = DebugOpt,
@@ -56,7 +57,7 @@ def localize_cmd(
     w, h = parse_image_size(image_size)
     cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, image_width=w,
                                   image_height=h, device=device, max_image_pixels=max_image_pixels,
-                                  fine_readout=fine_readout)
+                                  fine_readout=fine_readout, scene_samples=scene_samples)
     oracle_gt = None
     if oracle_matches:
         from stages import evaluate

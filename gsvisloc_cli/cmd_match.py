@@ -6,8 +6,8 @@ from typing import Optional
 
 import typer
 
-from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, app, guarded, parse_image_size,
-                  query_set)
+from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, SceneSamplesOpt, app, guarded,
+                  parse_image_size, query_set)
 from .weights import resolve_model
 
 ModelOpt = typer.Option(None, "--model", "-m", help="Model checkpoint: NAME.safetensors with NAME.json beside it "
@@ -20,7 +20,10 @@ def encode_scene_cmd(
     scene: Path = typer.Argument(..., metavar="SCENE_H5", help="scene.h5 written by prep-gs."),
     model: Optional[Path] = ModelOpt,
     output: Path = typer.Option(..., "--output", "-o", help="The scene_feats.h5 to write."),
-    seed: int = typer.Option(0, help="Seed of the subsample to the model's number of Gaussians."),
+    seed: int = typer.Option(0, help="Seed of the (first) subsample to the model's number of Gaussians."),
+    samples: int = typer.Option(4, "--samples", min=1, help="Subsamples encoded (seeds SEED, SEED+1, ...); match "
+                                "pools its matches over them (1 when the scene has no more Gaussians than the model "
+                                "takes)."),
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
     debug: bool = DebugOpt,
 ):
@@ -30,15 +33,16 @@ def encode_scene_cmd(
     from .console import err, kv_table, print_json
 
     existed = output.exists()
-    path = encode_scene.run(encode_scene.EncodeConfig(seed=seed, device=device), scene, resolve_model(model), output,
-                            overwrite=overwrite)
+    path = encode_scene.run(encode_scene.EncodeConfig(seed=seed, samples=samples, device=device), scene,
+                            resolve_model(model), output, overwrite=overwrite)
     s = encode_scene.summary(path)
     s["skipped"] = existed and not overwrite
     if not quiet:
         err.print(kv_table(f"scene features {path}", {
             "scene_id": s["scene_id"][:16] + "…", "model_id": s["model_id"][:16] + "…",
-            "Gaussians encoded": f"{s['num_gaussians_used']:,}", "points (N_g)": f"{s['num_points']:,}",
-            "feature dim": s["feature_dim"], "voxel sizes": ", ".join(f"{v:.4g}" for v in s["voxels"]),
+            "Gaussians encoded": f"{s['num_gaussians_used']:,}", "samples": s["samples"],
+            "points (N_g)": " + ".join(f"{n:,}" for n in s["sample_sizes"]),
+            "feature dim": s["feature_dim"], "voxel sizes (first sample)": ", ".join(f"{v:.4g}" for v in s["voxels"]),
             "skipped (up to date)": s["skipped"], "notes": s["notes"]}))
     if json_out:
         print_json(s)
@@ -62,6 +66,7 @@ def match_cmd(
                                                "model's."),
     image_size: Optional[str] = typer.Option(None, help="Network input WxH (default: the model's, e.g. 480x480)."),
     shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
+    scene_samples: int = SceneSamplesOpt,
     max_image_pixels: int = MaxPixelsOpt,
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
     debug: bool = DebugOpt,
@@ -77,7 +82,7 @@ def match_cmd(
                             max_image_pixels=max_image_pixels, fine_readout=fine_readout)
     with progress_bar("matching queries", enabled=not quiet) as update:
         path = match.run(cfg, scene, qdict, folder, resolve_model(model), output, overwrite=overwrite,
-                         shard=match.parse_shard(shard), progress=update)
+                         shard=match.parse_shard(shard), progress=update, scene_samples=scene_samples)
     s = match.summary(path)
     if not quiet:
         err.print(kv_table(f"matches {path}", {

@@ -3,6 +3,14 @@
 Computed once per (scene, model) and cached: ``/points (N_g, 3)`` are the encoder's last-stage points Q and
 ``/features (N_g, C_c)`` their features F_s. The chosen voxel sizes, radii and the positional-encoding frame
 (robust centre and extent) are stored as attributes, so that nothing assumes metres.
+
+A scene with more Gaussians than the model takes is encoded as ``samples`` subsamples (seeds ``seed``,
+``seed + 1``, ...), stored one after the other in the same datasets: attribute ``sample_sizes (K,)`` says how
+many rows each has, and the frame (``pe_centre (K, 3)``, ``pe_extent (K,)``) and the voxel sizes and radii
+(``(K, L)``) are per sample. ``match`` matches a query against each and pools the matches into one PnP
+(EXPERIMENTS.md: four samples against one, 19 held-out views of four rooms, PnP median 1.9 / 3.3 / 3.4 / 17.7 cm
+against 2.3 / 7.6 / 5.8 / 22.7 cm). Files written before this had one sample and the frame as ``(3,)`` and a
+scalar; they are read as one sample.
 """
 from __future__ import annotations
 
@@ -17,8 +25,13 @@ from .errors import InputError
 
 @dataclass(frozen=True)
 class EncodeConfig:
-    seed: int = 0          # the subsample to the model's num_gaussians
+    seed: int = 0          # the subsample to the model's num_gaussians (the first of them)
+    samples: int = 4       # subsamples encoded (one when the scene has no more Gaussians than the model takes)
     device: str = "auto"
+
+    def __post_init__(self):
+        if self.samples < 1:
+            raise InputError(f"--samples {self.samples} must be at least 1")
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -50,23 +63,35 @@ def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: s
     prep_min = meta["gaussians"].get("min_opacity")
     if prep_min is not None and abs(prep_min - net.cfg.min_opacity) > 1e-9:
         notes.append(f"scene filtered at opacity >= {prep_min}, the model was trained at >= {net.cfg.min_opacity}")
-    scene = prepare_scene(g, net.cfg, seed=config.seed)
-    with torch.no_grad():
-        points, feats, anchor = net.encode_scene(scene)
-    points, feats = points.cpu().numpy().astype(np.float32), feats.cpu().numpy().astype(np.float32)
+    samples = config.samples
+    if samples > 1 and len(g) <= net.cfg.num_gaussians:
+        samples = 1  # every subsample would be the whole scene
+        notes.append(f"one sample, not {config.samples}: the scene has no more Gaussians than the model takes "
+                     f"({len(g):,} <= {net.cfg.num_gaussians:,})")
+    scenes, points, feats, anchors = [], [], [], []
+    for k in range(samples):
+        scene = prepare_scene(g, net.cfg, seed=config.seed + k)
+        with torch.no_grad():
+            p, f, a = net.encode_scene(scene)
+        scenes.append(scene)
+        points.append(p.cpu().numpy().astype(np.float32))
+        feats.append(f.cpu().numpy().astype(np.float32))
+        if a is not None:
+            anchors.append(a.cpu().numpy().astype(np.float32))
 
     def fill(f):
-        f.create_dataset("points", data=points)
-        f.create_dataset("features", data=feats)
-        if anchor is not None:  # the fine level's per-point anchor features (fine_query="anchor")
-            f.create_dataset("anchor_features", data=anchor.cpu().numpy().astype(np.float32))
+        f.create_dataset("points", data=np.concatenate(points))
+        f.create_dataset("features", data=np.concatenate(feats))
+        if anchors:  # the fine level's per-point anchor features (fine_query="anchor")
+            f.create_dataset("anchor_features", data=np.concatenate(anchors))
         a = f.attrs
-        a["num_gaussians_used"] = len(scene.features_NF)
-        a["num_points"] = len(points)
-        a["voxels"] = np.asarray(scene.pyramid.voxels)
-        a["radii"] = np.asarray(scene.pyramid.radii)
-        a["pe_centre"] = scene.centre_3.astype(np.float64)
-        a["pe_extent"] = scene.extent
+        a["num_gaussians_used"] = len(scenes[0].features_NF)
+        a["num_points"] = sum(len(p) for p in points)
+        a["sample_sizes"] = np.array([len(p) for p in points], np.int64)
+        a["voxels"] = np.array([s.pyramid.voxels for s in scenes], np.float64)
+        a["radii"] = np.array([s.pyramid.radii for s in scenes], np.float64)
+        a["pe_centre"] = np.array([s.centre_3 for s in scenes], np.float64)
+        a["pe_extent"] = np.array([s.extent for s in scenes], np.float64)
         a["notes"] = "; ".join(notes)
 
     write_h5(output, "scene_features", config=cfg_json, inputs=inputs, scene_id=meta["scene_id"], fill=fill,
@@ -74,25 +99,40 @@ def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: s
     return output
 
 
+def _samples(f, path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """sample_sizes (K,), pe_centre (K, 3), pe_extent (K,) of an open file (one sample in files that predate them)."""
+    n = int(f["points"].shape[0])
+    sizes = np.asarray(f.attrs.get("sample_sizes", [n]), np.int64).reshape(-1)
+    centre = np.asarray(f.attrs["pe_centre"], np.float64).reshape(-1, 3)
+    extent = np.asarray(f.attrs["pe_extent"], np.float64).reshape(-1)
+    if sizes.sum() != n or len(centre) != len(sizes) or len(extent) != len(sizes) or (sizes < 1).any():
+        raise InputError(f"sample_sizes {sizes.tolist()}, pe_centre {centre.shape} and pe_extent {extent.shape} do "
+                         f"not describe its {n} points", path)
+    return sizes, centre, extent
+
+
 def load_features(path: str | Path, scene_id: str | None = None) -> dict:
-    """points (S, 3), features (S, C), anchor_features (S, C_1) or None, pe_centre, pe_extent, scene_id,
-    model_id, model config."""
+    """points (S, 3), features (S, C), anchor_features (S, C_1) or None, the samples' row counts
+    ``sample_sizes (K,)`` and frames ``pe_centre (K, 3)``, ``pe_extent (K,)``, scene_id, model_id, model config."""
     with open_h5(path, "scene_features", scene_id=scene_id) as f:
         meta = read_meta(f)
         if "model_id" not in meta:
             raise InputError("scene_features file has no model_id", path)
         anchor = f["anchor_features"][...] if "anchor_features" in f else None
+        sizes, centre, extent = _samples(f, path)
         return dict(points=f["points"][...], features=f["features"][...], anchor_features=anchor,
-                    pe_centre=f.attrs["pe_centre"][...],
-                    pe_extent=float(f.attrs["pe_extent"]), scene_id=meta["scene_id"], model_id=meta["model_id"],
-                    model=meta["config"]["model"], num_points=int(f.attrs["num_points"]))
+                    sample_sizes=sizes, pe_centre=centre, pe_extent=extent, scene_id=meta["scene_id"],
+                    model_id=meta["model_id"], model=meta["config"]["model"], num_points=int(f.attrs["num_points"]))
 
 
 def summary(path: str | Path) -> dict:
     with open_h5(path, "scene_features") as f:
         meta = read_meta(f)
+        sizes, _, extent = _samples(f, path)
+        voxels = np.asarray(f.attrs["voxels"], np.float64).reshape(len(sizes), -1)
         return {"output": str(path), "scene_id": meta["scene_id"], "model_id": meta["model_id"],
-                "num_points": int(f.attrs["num_points"]), "feature_dim": int(f["features"].shape[1]),
+                "num_points": int(f.attrs["num_points"]), "samples": len(sizes), "sample_sizes": sizes.tolist(),
+                "feature_dim": int(f["features"].shape[1]),
                 "num_gaussians_used": int(f.attrs["num_gaussians_used"]),
-                "voxels": f.attrs["voxels"].tolist(), "pe_extent": float(f.attrs["pe_extent"]),
+                "voxels": voxels[0].tolist(), "pe_extent": float(extent[0]),
                 "notes": str(f.attrs.get("notes", ""))}

@@ -5,6 +5,8 @@ Per query group: ``keypoints (M, 2)`` float32 in original-image pixels (pixel ce
 highest first), ``point_ids (M,)`` rows of scene_feats' /points, ``variance (M,)`` of the fine heatmap (total
 variance in original pixels squared: each axis's variance scaled by its own resize factor squared), and the
 attribute ``camera`` (``MODEL W H params...``). The network's resize is undone before anything is written.
+A scene encoded as several subsamples (encode_scene) is matched against each; the matches are pooled, sorted by
+score, and their ``point_ids`` index the concatenated rows.
 """
 from __future__ import annotations
 
@@ -61,9 +63,10 @@ def select_shard(names: list[str], shard: tuple[int, int] | None) -> list[str]:
 
 
 def resolve_scene_features(scene: str | Path, model: str | Path, cache_dir: Path, stem: str, model_id: str,
-                           device: str, overwrite: bool = False) -> Path:
+                           device: str, overwrite: bool = False, samples: int | None = None) -> Path:
     """A scene_feats.h5 for ``scene`` (.ply / .splat / INRIA folder / scene.h5 / scene_feats.h5), running
-    prep-gs and encode-scene into ``cache_dir`` when given raw inputs."""
+    prep-gs and encode-scene into ``cache_dir`` when given raw inputs (``samples`` subsamples; None: encode-scene's
+    default)."""
     import h5py
 
     from . import encode_scene, prep_gs
@@ -91,13 +94,16 @@ def resolve_scene_features(scene: str | Path, model: str | Path, cache_dir: Path
         prep_gs.run(prep_gs.PrepConfig(min_opacity=cfg.get("min_opacity", 0.9), max_gaussians=100_000), scene, scene_h5,
                     overwrite=overwrite)
     out = cache_dir / f"{stem}_scene_feats.h5"
-    return encode_scene.run(encode_scene.EncodeConfig(device=device), scene_h5, model, out, overwrite=overwrite)
+    enc = encode_scene.EncodeConfig(device=device) if samples is None else \
+        encode_scene.EncodeConfig(device=device, samples=samples)
+    return encode_scene.run(enc, scene_h5, model, out, overwrite=overwrite)
 
 
 def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path,
         output: str | Path, overwrite: bool = False, shard: tuple[int, int] | None = None,
-        progress: Callable[[int, int], None] | None = None) -> Path:
-    """Match every query (``{name: pycolmap.Camera}``, images under ``images``) against the scene."""
+        progress: Callable[[int, int], None] | None = None, scene_samples: int | None = None) -> Path:
+    """Match every query (``{name: pycolmap.Camera}``, images under ``images``) against the scene (a .ply or
+    scene.h5 is encoded first, as ``scene_samples`` subsamples; None: encode-scene's default)."""
     import torch
 
     from .artifacts import BatchWriter
@@ -112,7 +118,8 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     net, model_id = load_model(model, device)
     if config.fine_readout and net.fine is not None:
         net.fine.readout = config.fine_readout
-    feats_path = resolve_scene_features(scene, model, output.parent, output.stem, model_id, config.device)
+    feats_path = resolve_scene_features(scene, model, output.parent, output.stem, model_id, config.device,
+                                        samples=scene_samples)
     sf = load_features(feats_path)
     W = config.image_width or net.cfg.image_width
     H = config.image_height or net.cfg.image_height
@@ -124,12 +131,16 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
                                  "model_id": sf["model_id"]},
               "queries": {"count": len(names), "sha256": hashlib.sha256(
                   "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
-    points = torch.as_tensor(sf["points"], device=device)
-    feats = torch.as_tensor(sf["features"], device=device)
-    centre = torch.as_tensor(sf["pe_centre"], dtype=torch.float32, device=device)
-    anchor = None if sf["anchor_features"] is None else torch.as_tensor(sf["anchor_features"], device=device)
-    if net.uses_anchor_features and anchor is None:
+    if net.uses_anchor_features and sf["anchor_features"] is None:
         raise InputError("has no anchor_features, which this model's fine level needs; rerun encode-scene", feats_path)
+    samples = []  # per subsample: (first row, points, features, PE centre, PE extent, anchor features or None)
+    for k, (a, b) in enumerate(zip(np.cumsum(sf["sample_sizes"]) - sf["sample_sizes"], np.cumsum(sf["sample_sizes"]))):
+        samples.append((int(a), torch.as_tensor(sf["points"][a:b], device=device),
+                        torch.as_tensor(sf["features"][a:b], device=device),
+                        torch.as_tensor(sf["pe_centre"][k], dtype=torch.float32, device=device),
+                        float(sf["pe_extent"][k]),
+                        None if sf["anchor_features"] is None else torch.as_tensor(sf["anchor_features"][a:b],
+                                                                                   device=device)))
     with BatchWriter(output, "matches", config=cfg_json, inputs=inputs, scene_id=sf["scene_id"],
                      model_id=model_id, overwrite=overwrite) as writer:
         todo = [n for n in names if n not in writer.done]
@@ -138,17 +149,22 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
             rgb = read_rgb(images / name, config.max_image_pixels)
             h, w = rgb.shape[:2]
             check_size(images / name, w, h, cam)
+            x = _to_tensor(rgb, W, H, device)
+            parts = []
             with torch.no_grad():
-                out = net(_to_tensor(rgb, W, H, device), points, feats, centre, sf["pe_extent"],
-                          threshold=config.threshold, anchor_SA=anchor)
+                for first, points, feats, centre, extent, anchor in samples:
+                    out = net(x, points, feats, centre, extent, threshold=config.threshold, anchor_SA=anchor)
+                    parts.append((out["xy"].cpu().numpy(), out["points3d"].cpu().numpy(), out["mconf"].cpu().numpy(),
+                                  out["j"].cpu().numpy() + first, out["var"].cpu().numpy()))
+            xy, X, score, ids, var = (np.concatenate(c) for c in zip(*parts))
+            order = np.argsort(-score, kind="stable")  # pooled over the samples, highest score first
             sx, sy = w / W, h / H  # network pixels -> original pixels (edges at integers in both)
-            kp = out["xy"].cpu().numpy() * np.array([sx, sy], np.float32)
             writer.add(name, {
-                "keypoints": kp.astype(np.float32),
-                "points3D": out["points3d"].cpu().numpy().astype(np.float32),
-                "scores": out["mconf"].cpu().numpy().astype(np.float32),
-                "point_ids": out["j"].cpu().numpy().astype(np.int64),
-                "variance": (out["var"].cpu().numpy() @ np.array([sx * sx, sy * sy])).astype(np.float32),
+                "keypoints": (xy[order] * np.array([sx, sy])).astype(np.float32),
+                "points3D": X[order].astype(np.float32),
+                "scores": score[order].astype(np.float32),
+                "point_ids": ids[order].astype(np.int64),
+                "variance": (var[order] @ np.array([sx * sx, sy * sy])).astype(np.float32),
             }, {"camera": camera_to_text(cam), "image_size": [w, h], "network_size": [W, H]})
             if progress:
                 progress(done, len(todo))

@@ -168,16 +168,107 @@ def test_match_scales_each_axis_variance_by_its_own_resize(tmp_path, scene, mode
 
     out = tmp_path / "m.h5"
     match.run(match.MatchConfig(threshold=0.0, image_width=160, image_height=160), ply,
-              {"a.png": parse_camera("PINHOLE 320 240 260 260 160 120")}, d / "images", model_path, out)
+              {"a.png": parse_camera("PINHOLE 320 240 260 260 160 120")}, d / "images", model_path, out,
+              scene_samples=1)
     net, _ = load_model(model_path)
     sf = load_features(tmp_path / "m_scene_feats.h5")
+    assert sf["sample_sizes"].tolist() == [len(sf["points"])]
     with torch.no_grad():
         o = net(match._to_tensor(read_rgb(d / "images" / "a.png"), 160, 160, "cpu"), torch.as_tensor(sf["points"]),
-                torch.as_tensor(sf["features"]), torch.as_tensor(sf["pe_centre"], dtype=torch.float32),
-                sf["pe_extent"], threshold=0.0, anchor_SA=torch.as_tensor(sf["anchor_features"]))
+                torch.as_tensor(sf["features"]), torch.as_tensor(sf["pe_centre"][0], dtype=torch.float32),
+                float(sf["pe_extent"][0]), threshold=0.0, anchor_SA=torch.as_tensor(sf["anchor_features"]))
     var = o["var"].numpy()
     assert len(var) >= 2 and not np.allclose(var[:, 0], var[:, 1])  # anisotropic heatmaps: the check can fail
     with h5py.File(out) as f:
         got = f["a.png"]["variance"][...]
     np.testing.assert_allclose(got, var[:, 0] * 4 + var[:, 1] * 2.25, rtol=1e-5)
     assert not np.allclose(got, (var[:, 0] + var[:, 1]) * 3.0, rtol=1e-3)  # sx * sy * total differs
+
+
+def _net_matches(net, rgb, sf, rows, k):
+    """The network's matches of one image against sample k (rows [a, b) of scene_feats), original pixels."""
+    a, b = rows
+    with torch.no_grad():
+        o = net(match._to_tensor(rgb, 160, 120, "cpu"), torch.as_tensor(sf["points"][a:b]),
+                torch.as_tensor(sf["features"][a:b]), torch.as_tensor(sf["pe_centre"][k], dtype=torch.float32),
+                float(sf["pe_extent"][k]), threshold=0.0, anchor_SA=torch.as_tensor(sf["anchor_features"][a:b]))
+    return o["xy"].numpy() * 2.0, o["j"].numpy() + a, o["mconf"].numpy()
+
+
+def test_scene_samples_are_encoded_apart_and_their_matches_pooled(tmp_path, scene, model_path):
+    """A scene with more Gaussians (6,000) than the model takes (4,000) is encoded as K seeded subsamples, one after
+    the other; match pools each sample's matches, sorted by score, with point_ids into the concatenated rows."""
+    from stages.encode_scene import load_features
+    from stages.images import read_rgb
+    from stages.nets.weights import load_model
+
+    d, ply, _ = scene
+    sh = prep_gs.run(prep_gs.PrepConfig(), ply, tmp_path / "s.h5")
+    one = load_features(encode_scene.run(encode_scene.EncodeConfig(samples=1), sh, model_path, tmp_path / "f1.h5"))
+    three = load_features(encode_scene.run(encode_scene.EncodeConfig(samples=3), sh, model_path, tmp_path / "f3.h5"))
+    sizes = three["sample_sizes"]
+    assert len(sizes) == 3 and sizes.sum() == len(three["points"]) == len(three["features"])
+    assert three["pe_centre"].shape == (3, 3) and three["pe_extent"].shape == (3,)
+    ends = np.cumsum(sizes)
+    rows = list(zip(ends - sizes, ends))
+    # the first sample is the one-sample encoding (seed 0); the others are other subsamples
+    np.testing.assert_array_equal(three["points"][:sizes[0]], one["points"])
+    np.testing.assert_array_equal(three["features"][:sizes[0]], one["features"])
+    a, b = rows[1]
+    assert sizes[1] != sizes[0] or not np.array_equal(three["points"][a:b], one["points"])
+    # a subsample from seed 1 is the second sample of seed 0's encoding
+    shifted = load_features(encode_scene.run(encode_scene.EncodeConfig(seed=1, samples=1), sh, model_path,
+                                             tmp_path / "f_seed1.h5"))
+    np.testing.assert_array_equal(shifted["points"], three["points"][a:b])
+
+    out = match.run(match.MatchConfig(threshold=0.0), tmp_path / "f3.h5",
+                    {"a.png": parse_camera("PINHOLE 320 240 260 260 160 120")}, d / "images", model_path,
+                    tmp_path / "m.h5")
+    net, _ = load_model(model_path)
+    rgb = read_rgb(d / "images" / "a.png")
+    parts = [_net_matches(net, rgb, three, r, k) for k, r in enumerate(rows)]
+    with h5py.File(out) as f:
+        g = f["a.png"]
+        kp, X, ids, score = g["keypoints"][...], g["points3D"][...], g["point_ids"][...], g["scores"][...]
+    assert len(ids) == sum(len(p[1]) for p in parts) and all(len(p[1]) for p in parts)
+    assert (np.diff(score) <= 0).all()  # pooled, highest score first
+    np.testing.assert_array_equal(X, three["points"][ids])  # point_ids index the concatenated rows
+    # each sample's matches are there, at the keypoints that sample alone gives
+    got = {(int(i), round(float(x), 3), round(float(y), 3)) for i, (x, y) in zip(ids, kp)}
+    want = {(int(i), round(float(x), 3), round(float(y), 3)) for xy, j, _ in parts for i, (x, y) in zip(j, xy)}
+    assert got == want
+    assert {int(np.searchsorted(ends, i, side="right")) for i in ids} == {0, 1, 2}
+
+
+def test_scene_samples_collapse_to_one_when_nothing_is_subsampled_and_old_files_read_as_one(tmp_path, scene,
+                                                                                           model_path):
+    from stages.encode_scene import load_features, summary
+
+    d, ply, _ = scene
+    small = prep_gs.run(prep_gs.PrepConfig(max_gaussians=3000), ply, tmp_path / "small.h5")  # < 4,000
+    f = encode_scene.run(encode_scene.EncodeConfig(samples=4), small, model_path, tmp_path / "f.h5")
+    s = summary(f)
+    assert s["samples"] == 1 and "one sample, not 4" in s["notes"]
+    with pytest.raises(InputError, match="at least 1"):
+        encode_scene.EncodeConfig(samples=0)
+    # a file written before samples existed: pe_centre (3,), a scalar pe_extent, no sample_sizes
+    with h5py.File(f, "a") as h:
+        centre = h.attrs["pe_centre"][0].copy()
+        extent = float(h.attrs["pe_extent"][0])
+        h.attrs["pe_centre"], h.attrs["pe_extent"] = centre, extent
+        del h.attrs["sample_sizes"]
+    sf = load_features(f)
+    assert sf["sample_sizes"].tolist() == [len(sf["points"])] and sf["pe_centre"].shape == (1, 3)
+    assert sf["pe_extent"].tolist() == [extent]
+    with h5py.File(f, "a") as h:  # sizes that do not add up are refused
+        h.attrs["sample_sizes"] = np.array([1, len(sf["points"])])
+    with pytest.raises(InputError, match="do not describe"):
+        load_features(f)
+
+
+def test_scene_samples_cli_defaults_agree_with_encode_config():
+    from gsvisloc_cli.app import SceneSamplesOpt
+
+    assert SceneSamplesOpt.default == encode_scene.EncodeConfig().samples
+    r = runner.invoke(app, ["encode-scene", "--help"])
+    assert "--samples" in r.output
