@@ -96,7 +96,7 @@ def refine_cmd(
     matcher_weights: Optional[str] = typer.Option(None, "--matcher-weights", help="loftr: a local .safetensors "
                                                   "file of kornia's LoFTR weights (see stages/matchers/loftr.py)."),
     max_error: float = typer.Option(4.0, help="PnP inlier threshold in original-image pixels."),
-    min_inliers: int = typer.Option(20, help="An iteration with fewer inliers keeps the previous pose."),
+    min_inliers: int = typer.Option(12, help="An iteration with fewer inliers keeps the previous pose."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Write per query: matches coloured by reprojection "
                                                            "error, and query | input-pose render | refined render."),
     max_image_pixels: int = MaxPixelsOpt,

@@ -1,6 +1,7 @@
 """Benchmark case ``match`` (registered by scripts/bench.py): per-query match time for both presets at
 their network size (cpu 320x240, paper 480x480) against an encoded 100K-Gaussian scene, FLOPs of one forward pass against this CPU's measured fp32
-matmul rate (the floor), and the scene encoding time."""
+matmul rate (the floor), and the scene encoding time; then the same with encode-scene's default number of scene
+subsamples, whose matches the match stage pools (one per sample: a preset that takes all 100K has one)."""
 from __future__ import annotations
 
 import time
@@ -27,6 +28,7 @@ def bench_match(args) -> str:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
+    from stages.encode_scene import EncodeConfig
     from stages.gaussians.random import random_gaussians
     from stages.nets.config import preset
     from stages.nets.model import GSVisLoc, prepare_scene
@@ -36,7 +38,8 @@ def bench_match(args) -> str:
     rows = [f"Measured fp32 matmul rate (2048x2048 `torch.mm`, {torch.get_num_threads()} threads): "
             f"{rate:.1f} GFLOP/s.", "",
             "| preset | scene prep (numpy) | scene encoding | N_g | match per query | FLOPs per query | "
-            "floor at the matmul rate | target |", "|---|---|---|---|---|---|---|---|"]
+            "floor at the matmul rate | target | samples | encoding, all samples | match per query, all samples |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name in args.presets.split(","):
         cfg = preset(name)
         with warnings.catch_warnings():
@@ -57,13 +60,22 @@ def bench_match(args) -> str:
             with FlopCounterMode(display=False) as fc:
                 net(img, Q, F, centre, scene.extent, anchor_SA=A)
             flops = fc.get_total_flops()
+            k = EncodeConfig().samples if len(g) > cfg.num_gaussians else 1  # as encode-scene decides
+            t = time.perf_counter()
+            encoded = [net.encode_scene(prepare_scene(g, cfg, seed=s)) for s in range(k)]
+            t_enc_k = time.perf_counter() - t
+            t_match_k = min(_timed(lambda: [net(img, q, f, centre, scene.extent, anchor_SA=a) for q, f, a in encoded])
+                            for _ in range(reps))
         target = "<= 1.0 s: " + ("yes" if t_match <= 1.0 else "NO") if name == "cpu" else ""
         rows.append(f"| {name} | {t_prep:.2f} s | {t_enc:.2f} s ({len(scene.features_NF):,} Gaussians) | "
-                    f"{len(Q):,} | {t_match:.2f} s | {flops / 1e9:.1f} G | {flops / 1e9 / rate:.2f} s | {target} |")
+                    f"{len(Q):,} | {t_match:.2f} s | {flops / 1e9:.1f} G | {flops / 1e9 / rate:.2f} s | {target} | "
+                    f"{k} | {t_enc_k:.2f} s (prep included) | {t_match_k:.2f} s |")
     head = "### match: the GSVisLoc network on the CPU (random weights; speed does not depend on them)"
     notes = ("Match time is one forward pass (image encoder, alignment, coarse and fine matching) for a "
              "query at the preset's network size (cpu 320x240, paper 480x480) against the already encoded "
              "scene; the scene encoding is done once per scene "
-             "and cached by `encode-scene`. FLOPs are counted by `torch.utils.flop_counter` (matmuls, "
+             "and cached by `encode-scene`; with several subsamples (`encode-scene --samples`, the default "
+             "in the `samples` column) each is encoded once and each query is matched against every one. "
+             "FLOPs are counted by `torch.utils.flop_counter` (matmuls, "
              "convolutions, attention).")
     return "\n".join([head, "", *rows, "", notes])

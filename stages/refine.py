@@ -25,7 +25,7 @@ class RefineConfig:
     matcher: str = "sift"
     matcher_weights: str | None = None  # loftr: a local .safetensors file (recorded by sha256 in the inputs)
     max_error: float = 4.0        # PnP threshold in original-image pixels
-    min_inliers: int = 20
+    min_inliers: int = 12        # 20 before: it threw away correct poses of 15-19 SIFT matches on plain walls
     min_alpha: float = 0.5        # render pixels less opaque than this have no reliable depth
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 0

@@ -191,3 +191,33 @@ def test_shipped_model_scripts_orbit_eval_package(tiny_synth, tiny_model, tmp_pa
     assert sha256_file(out) == sha256_file(tiny_model) and read_model_json(out)["threshold"] == 0.1
     assert read_model_json(out)["fine_readout"] == want
     assert json.loads(out.with_suffix(".json").read_text())["provenance"]["note"] == "test"
+
+
+def test_heldout_loss_is_chance_for_a_model_that_scores_every_pair_alike(tiny_synth, tiny_model, tmp_path):
+    """scripts/heldout_loss.py: with the coarse projections zeroed every (cell, point) pair scores alike, so the
+    dual-softmax is uniform and the loss must equal log(cells) + log(points); the random model's loss differs."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from stages.nets.weights import load_model
+
+    net, _ = load_model(tiny_model)
+    with torch.no_grad():
+        for lin in (net.coarse.proj_img, net.coarse.proj_pts):
+            lin.weight.zero_()
+            lin.bias.zero_()
+    flat = save_model(net, tmp_path / "flat.safetensors")
+    script = Path(__file__).resolve().parents[1] / "scripts" / "heldout_loss.py"
+    got = {}
+    for tag, model in (("flat", flat), ("random", tiny_model)):
+        r = subprocess.run([sys.executable, str(script), str(model), "--scenes", str(tiny_synth), "--views", "2",
+                            "--json", str(tmp_path / f"{tag}.json")], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        got[tag] = json.loads((tmp_path / f"{tag}.json").read_text())["scenes"][0]
+    flat_r, rand_r = got["flat"], got["random"]
+    assert flat_r["views"] == 2 and flat_r["num_gt"] > 0
+    n_points = flat_r["chance"] - np.log(20 * 15)  # 160 x 120 network image: 20 x 15 cells
+    assert 10 < np.exp(n_points) < 400  # about the model's 300 points
+    assert abs(flat_r["coarse_loss"] - flat_r["chance"]) < 1e-3
+    assert abs(rand_r["coarse_loss"] - rand_r["chance"]) > 1e-2 and 0 <= rand_r["top1"] <= rand_r["top1_within1"] <= 1

@@ -131,3 +131,37 @@ def test_loftr_matcher_from_local_weights(small_room, tmp_path):
     with h5py.File(tmp_path / "r.h5") as f:
         assert json.loads(f.attrs["inputs"])["matcher_weights"]["sha256"] == sha256_file(path)
         assert json.loads(f.attrs["config"])["matcher"] == "loftr"
+
+
+def test_an_iteration_of_12_to_19_correct_matches_is_accepted_by_default(small_room):
+    """The default gate (12 inliers) takes a pose that 15 correct render-query matches give, which the gate of 20
+    used before threw away (room303's plain walls: 15-19 SIFT matches, every one an inlier, kept 13-26 cm off)."""
+    from stages.geometry import read_queries
+    from stages.gaussians import load_gaussians
+    from stages.raster import camera_intrinsics, render
+
+    name, cam = next(iter(read_queries(small_room / "queries_with_intrinsics.txt").items()))
+    truth = np.asarray(read_poses(small_room / "gt_test.txt")[name].matrix())
+    start = np.asarray(perturb({name: rigid_from_matrix(truth)}, 8.0, 2.0)[name].matrix())
+    g = load_gaussians(small_room / "scene.ply")
+    K, _, _, _ = camera_intrinsics(cam)
+
+    def fifteen_true_matches(query_rgb, rendered_rgb):
+        """15 pixels of the render (one iteration: made at the start pose) with depth, and where their 3D points
+        project in the query (at its true pose)."""
+        view = render(g, cam, start)
+        ys, xs = np.nonzero((view.alpha_HW > 0.9) & (view.depth_HW > 0))
+        pick = np.random.default_rng(0).choice(len(xs), 15, replace=False)
+        kr = np.c_[xs[pick], ys[pick]] + 0.5
+        X, ok = refine.lift(kr, view.depth_HW, view.alpha_HW, K, start, 0.5)
+        Xc = X @ truth[:, :3].T + truth[:, 3]
+        return (Xc @ K.T)[:, :2] / Xc[:, 2:], kr[ok]
+
+    rgb = np.zeros((cam.height, cam.width, 3), np.uint8)
+    for gate, moves in ((refine.RefineConfig().min_inliers, True), (20, False)):
+        out = refine.refine_query(g, rgb, cam, start, refine.RefineConfig(iterations=1, min_inliers=gate),
+                                  fifteen_true_matches)
+        t_m, _ = evaluate.pose_errors(out["pose"], truth)  # scene units (metres)
+        assert out["record"]["iter_accepted"] == [moves]
+        assert (t_m < 0.01) if moves else (abs(t_m - 0.08) < 1e-6)
+    assert refine.RefineConfig().min_inliers <= 15
