@@ -113,7 +113,8 @@ def _samples(f, path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def load_features(path: str | Path, scene_id: str | None = None) -> dict:
     """points (S, 3), features (S, C), anchor_features (S, C_1) or None, the samples' row counts
-    ``sample_sizes (K,)`` and frames ``pe_centre (K, 3)``, ``pe_extent (K,)``, scene_id, model_id, model config."""
+    ``sample_sizes (K,)`` and frames ``pe_centre (K, 3)``, ``pe_extent (K,)``, scene_id, model_id, model config,
+    and ``encoding``: the rest of encode-scene's config (seed, samples)."""
     with open_h5(path, "scene_features", scene_id=scene_id) as f:
         meta = read_meta(f)
         if "model_id" not in meta:
@@ -122,7 +123,8 @@ def load_features(path: str | Path, scene_id: str | None = None) -> dict:
         sizes, centre, extent = _samples(f, path)
         return dict(points=f["points"][...], features=f["features"][...], anchor_features=anchor,
                     sample_sizes=sizes, pe_centre=centre, pe_extent=extent, scene_id=meta["scene_id"],
-                    model_id=meta["model_id"], model=meta["config"]["model"], num_points=int(f.attrs["num_points"]))
+                    model_id=meta["model_id"], model=meta["config"]["model"], num_points=int(f.attrs["num_points"]),
+                    encoding={k: v for k, v in meta["config"].items() if k != "model"})
 
 
 def summary(path: str | Path) -> dict:

@@ -128,13 +128,15 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     names = select_shard(list(queries), shard)
     cfg_json = {**config.to_json(), "model": net.cfg.to_json()}
     inputs = {"scene_features": {"path": str(feats_path.resolve()), "scene_id": sf["scene_id"],
-                                 "model_id": sf["model_id"]},
+                                 "model_id": sf["model_id"], "encoding": sf["encoding"],
+                                 "sample_sizes": sf["sample_sizes"].tolist()},
               "queries": {"count": len(names), "sha256": hashlib.sha256(
                   "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
     if net.uses_anchor_features and sf["anchor_features"] is None:
         raise InputError("has no anchor_features, which this model's fine level needs; rerun encode-scene", feats_path)
     samples = []  # per subsample: (first row, points, features, PE centre, PE extent, anchor features or None)
-    for k, (a, b) in enumerate(zip(np.cumsum(sf["sample_sizes"]) - sf["sample_sizes"], np.cumsum(sf["sample_sizes"]))):
+    ends = np.cumsum(sf["sample_sizes"])
+    for k, (a, b) in enumerate(zip(ends - sf["sample_sizes"], ends)):
         samples.append((int(a), torch.as_tensor(sf["points"][a:b], device=device),
                         torch.as_tensor(sf["features"][a:b], device=device),
                         torch.as_tensor(sf["pe_centre"][k], dtype=torch.float32, device=device),

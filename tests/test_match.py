@@ -272,3 +272,21 @@ def test_scene_samples_cli_defaults_agree_with_encode_config():
     assert SceneSamplesOpt.default == encode_scene.EncodeConfig().samples
     r = runner.invoke(app, ["encode-scene", "--help"])
     assert "--samples" in r.output
+
+
+def test_matches_of_another_encoding_are_refused_not_reused(tmp_path, scene, model_path):
+    """scene_feats.h5 re-encoded in place with another number of samples (same path, scene and model): matches made
+    from the old encoding must not be taken as up to date (refused unless --overwrite)."""
+    d, ply, _ = scene
+    q = {"a.png": parse_camera("PINHOLE 320 240 260 260 160 120")}
+    sh = prep_gs.run(prep_gs.PrepConfig(), ply, tmp_path / "s.h5")
+    feats, out = tmp_path / "f.h5", tmp_path / "m.h5"
+    encode_scene.run(encode_scene.EncodeConfig(samples=1), sh, model_path, feats)
+    match.run(match.MatchConfig(threshold=0.0), feats, q, d / "images", model_path, out)
+    encode_scene.run(encode_scene.EncodeConfig(samples=2), sh, model_path, feats, overwrite=True)
+    with pytest.raises(InputError, match="other inputs or settings"):
+        match.run(match.MatchConfig(threshold=0.0), feats, q, d / "images", model_path, out)
+    match.run(match.MatchConfig(threshold=0.0), feats, q, d / "images", model_path, out, overwrite=True)
+    with h5py.File(out) as f:
+        assert json.loads(f.attrs["inputs"])["scene_features"]["encoding"]["samples"] == 2
+        assert f["a.png"]["point_ids"][...].max() >= encode_scene.load_features(feats)["sample_sizes"][0]
