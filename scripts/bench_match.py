@@ -64,8 +64,11 @@ def bench_match(args) -> str:
             t = time.perf_counter()
             encoded = [net.encode_scene(prepare_scene(g, cfg, seed=s)) for s in range(k)]
             t_enc_k = time.perf_counter() - t
-            t_match_k = min(_timed(lambda: [net(img, q, f, centre, scene.extent, anchor_SA=a) for q, f, a in encoded])
-                            for _ in range(reps))
+            def match_all():  # as the match stage does: the image encoded once, matched against every sample
+                e = net.image_encoder(img)
+                return [net(img, q, f, centre, scene.extent, anchor_SA=a, image_features=e) for q, f, a in encoded]
+
+            t_match_k = min(_timed(match_all) for _ in range(reps))
         target = "<= 1.0 s: " + ("yes" if t_match <= 1.0 else "NO") if name == "cpu" else ""
         rows.append(f"| {name} | {t_prep:.2f} s | {t_enc:.2f} s ({len(scene.features_NF):,} Gaussians) | "
                     f"{len(Q):,} | {t_match:.2f} s | {flops / 1e9:.1f} G | {flops / 1e9 / rate:.2f} s | {target} | "

@@ -72,8 +72,7 @@ def _network_matches(cfg: LocalizeConfig, src: Path, queries: dict, images: str 
     mcfg = read_model_json(model)
     p = {"scene": prep_gs.run(prep_gs.PrepConfig(min_opacity=mcfg.get("min_opacity", 0.9)), src, out / "scene.h5",
                               overwrite=overwrite)}
-    enc = encode_scene.EncodeConfig(device=cfg.device) if cfg.scene_samples is None else \
-        encode_scene.EncodeConfig(device=cfg.device, samples=cfg.scene_samples)
+    enc = encode_scene.EncodeConfig(device=cfg.device, samples=cfg.scene_samples or encode_scene.EncodeConfig.samples)
     p["scene_features"] = encode_scene.run(enc, p["scene"], model, out / "scene_feats.h5", overwrite=overwrite)
     p["matches"] = match.run(match.MatchConfig(threshold=cfg.threshold, image_width=cfg.image_width,
                                                image_height=cfg.image_height, device=cfg.device,

@@ -94,8 +94,7 @@ def resolve_scene_features(scene: str | Path, model: str | Path, cache_dir: Path
         prep_gs.run(prep_gs.PrepConfig(min_opacity=cfg.get("min_opacity", 0.9), max_gaussians=100_000), scene, scene_h5,
                     overwrite=overwrite)
     out = cache_dir / f"{stem}_scene_feats.h5"
-    enc = encode_scene.EncodeConfig(device=device) if samples is None else \
-        encode_scene.EncodeConfig(device=device, samples=samples)
+    enc = encode_scene.EncodeConfig(device=device, samples=samples or encode_scene.EncodeConfig.samples)
     return encode_scene.run(enc, scene_h5, model, out, overwrite=overwrite)
 
 
@@ -154,8 +153,10 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
             x = _to_tensor(rgb, W, H, device)
             parts = []
             with torch.no_grad():
+                encoded = net.image_encoder(x)  # once per query, whatever the number of scene samples
                 for first, points, feats, centre, extent, anchor in samples:
-                    out = net(x, points, feats, centre, extent, threshold=config.threshold, anchor_SA=anchor)
+                    out = net(x, points, feats, centre, extent, threshold=config.threshold, anchor_SA=anchor,
+                              image_features=encoded)
                     parts.append((out["xy"].cpu().numpy(), out["points3d"].cpu().numpy(), out["mconf"].cpu().numpy(),
                                   out["j"].cpu().numpy() + first, out["var"].cpu().numpy()))
             xy, X, score, ids, var = (np.concatenate(c) for c in zip(*parts))

@@ -215,11 +215,12 @@ class GSVisLoc(nn.Module):
         return t["points"][0][a], self.scene_proj(f), (f1[a] if self.uses_anchor_features else None)
 
     def align(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
-              centre_3: torch.Tensor, extent: float):
+              centre_3: torch.Tensor, extent: float, image_features=None):
         """-> aligned image tokens (B, L, C), scene tokens (B, S, C), fine map (B, C_f, H/2, W/2) or None (coarse
-        only), coarse width."""
+        only), coarse width. ``image_features``: ``image_encoder(image_B3HW)`` if already computed."""
         B = image_B3HW.shape[0]
-        coarse, fine = self.image_encoder(image_B3HW)  # (B, C, H/8, W/8), (B, C_f, H/2, W/2)
+        # (B, C, H/8, W/8), (B, C_f, H/2, W/2)
+        coarse, fine = self.image_encoder(image_B3HW) if image_features is None else image_features
         hc, wc = coarse.shape[-2:]
         if self.aligner is None:
             # ablation: the encoder outputs as they are. No positional encodings either: they are there for the
@@ -234,12 +235,13 @@ class GSVisLoc(nn.Module):
 
     def forward(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
                 centre_3: torch.Tensor, extent: float, threshold: float | None = None,
-                anchor_SA: torch.Tensor | None = None) -> dict:
+                anchor_SA: torch.Tensor | None = None, image_features=None) -> dict:
         """Match B images against one encoded scene. Coordinates are network-image pixels (edges at integers);
-        matches come sorted by decreasing confidence."""
+        matches come sorted by decreasing confidence. ``image_features``: the images' ``image_encoder`` output,
+        when it is already at hand (one query matched against several encodings of a scene)."""
         if self.uses_anchor_features and anchor_SA is None:
             raise ValueError("this model's fine level needs the scene's anchor features (encode_scene's third output)")
-        img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent)
+        img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent, image_features)
         conf, b, i, j, mconf = self.coarse(img, pts, threshold=threshold)
         order = torch.argsort(mconf, descending=True, stable=True)
         b, i, j, mconf = b[order], i[order], j[order], mconf[order]
