@@ -54,12 +54,15 @@ def train_cmd(
                                                      "minutes in RUN/snapshots/ (for a learning curve)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
-    init_from: Optional[str] = typer.Option(None, "--init-from", metavar="CKPT|default",
-                                            help="Start from this model checkpoint's weights, with a fresh optimizer "
-                                                 "(fine-tuning). 'default' names the shipped default model "
-                                                 "(README: 10 minutes of it against 10 from scratch). The run "
-                                                 "takes the checkpoint's architecture (--set model keys on top "
-                                                 "must not change it; the preset gives the training recipe)."),
+    init_from: str = typer.Option("auto", "--init-from", metavar="auto|none|default|CKPT",
+                                  help="The weights the run starts from, with a fresh optimizer. auto (the "
+                                       "default): the shipped default model (fine-tuning) when the run's model "
+                                       "has its architecture (the cpu preset, no --set or ablation switch that "
+                                       "changes it, no --backbone-weights), else random weights; it says which. "
+                                       "none: random weights (training from scratch). default or a checkpoint: "
+                                       "that model, whose architecture the run takes (--set model keys on top "
+                                       "must not change it). Starting from the shipped model is the faster way "
+                                       "into a new scene (README, EXPERIMENTS.md)."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
     settings: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE",
                                                  help="Any training or model setting, for experiments (e.g. "
@@ -78,13 +81,15 @@ def train_cmd(
     from .console import err, print_json, warn
 
     w, h = parse_image_size(image_size)
-    init_path = _init_path(init_from)
     train_set, model_set = _parse_settings(settings or [])
+    ablate = {k: v for k, v in (("scene_encoder", scene_encoder), ("align", False if no_align else None),
+                                ("fine_level", False if coarse_only else None)) if v is not None}
+    init_path, recorded, note = _resolve_init(init_from, preset, model_set, ablate, backbone_weights,
+                                              output if resume else None)
     cfg = TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
                                  image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
-                                 scene_encoder=scene_encoder, align=False if no_align else None,
-                                 fine_level=False if coarse_only else None, schedule=schedule, augment=augment,
-                                 minutes=minutes, init_from=None if init_path is None else _sha256(init_path))
+                                 schedule=schedule, augment=augment, minutes=minutes, **ablate,
+                                 init_from=recorded if init_path is None else _sha256(init_path))
     cfg = cfg.with_(**train_set)
     model_config = None
     if model_set or init_path is not None:
@@ -106,6 +111,8 @@ def train_cmd(
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
     rank, world = init_distributed(resolve_device(device))
     quiet = quiet or rank != 0  # under torchrun only rank 0 talks
+    if note and not quiet:
+        err.print(note, soft_wrap=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device), init_from=init_path,
@@ -177,11 +184,55 @@ def _parse_settings(items: list[str]) -> tuple[dict, dict]:
     return out
 
 
-def _init_path(value: str | None) -> Path | None:
+def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbone_weights: str | None,
+                  resumed: Path | None) -> tuple[Path | None, str | None, str | None]:
+    """``--init-from`` -> (checkpoint to start from or None, the sha256 to record when None, a line to print).
+
+    ``auto`` starts from the shipped default model when the run's model (the preset with the --set model keys
+    and the ablation switches) has its architecture: measured faster into a new scene than random weights at
+    every budget (EXPERIMENTS.md). A resumed run keeps what its folder recorded (its checkpoint replaces the
+    weights anyway), so that folders made before auto existed, or with --init-from none, resume unchanged."""
+    import json
+
+    if value == "none":
+        return None, None, None
+    if value != "auto":
+        return _init_path(value), None, None
+    from stages.nets.config import ModelConfig
+    from stages.nets.config import preset as model_preset
+    from stages.nets.weights import read_model_json
+    from stages.training.checkpoint import architecture_diff
+
+    from .weights import shipped_model
+
+    shipped = shipped_model("default")
+    if resumed is not None and (resumed / "last.json").is_file():
+        recorded = json.loads((resumed / "last.json").read_text())["train"]["config"].get("init_from")
+        if shipped is not None and recorded == _sha256(shipped):
+            return shipped, None, None  # as --init-from default: the run keeps the shipped model's architecture
+        return None, recorded, None
+    scratch = "random initialisation (--init-from auto): "
+    if shipped is None:
+        return None, None, scratch + "the shipped default model is missing"
+    if backbone_weights:
+        return None, None, scratch + "--backbone-weights given"
+    try:
+        run_model = model_preset(preset).with_(**model_set, **ablate)
+    except (TypeError, ValueError):
+        return None, None, None  # a bad --set: the run's own check below says what is wrong
+    saved = ModelConfig.from_json(read_model_json(shipped))
+    diff = architecture_diff(saved, run_model)
+    if "name" in diff:
+        return None, None, scratch + f"the shipped default model is of the {saved.name} preset"
+    if diff:
+        return None, None, scratch + f"this run's model differs from the shipped default's ({', '.join(diff)})"
+    return shipped, None, ("starting from the shipped default model (fine-tuning; --init-from none trains from "
+                           "random weights)")
+
+
+def _init_path(value: str) -> Path:
     """``--init-from``: a checkpoint path, or the name of a model in the shipped weights folder (``default``,
     ``demo_room``) when no such file exists."""
-    if value is None:
-        return None
     from .weights import shipped_model
 
     p = Path(value)

@@ -5,7 +5,8 @@
         [--minutes 60] [--image-size WxH] [--batch-size 1] [--seed 0] [--backbone-weights FILE]
         [--variants full,no_alignment] [--mode single|multi] [--dry-run] [--json]
 
-Variants, each one `gsvisloc train` switch on top of the common flags:
+Variants, each one `gsvisloc train` switch on top of the common flags (every variant from random weights,
+`--init-from none`, as the paper trains each from scratch):
   full               the whole model
   no_3d_encoder      --scene-encoder linear      (sampled Gaussians through one linear layer, no KPConv)
   frozen_2d_encoder  --freeze-image-encoder      (ConvFormer backbone not fine-tuned; pass --backbone-weights)
@@ -161,7 +162,8 @@ def train(a: argparse.Namespace, variant: str, scenes: list[Path], run_dir: Path
         return "skipped"
     cmd = [*CLI, "train", *[x for s in scenes for x in ("--scenes", str(s))], "-o", str(run_dir),
            "--preset", a.preset, "--mode", a.mode, "--epochs", str(a.epochs), "--batch-size", str(a.batch_size),
-           "--lr", repr(a.lr), "--seed", str(a.seed), "--device", a.device, *VARIANTS[variant][0]]
+           "--lr", repr(a.lr), "--seed", str(a.seed), "--device", a.device, "--init-from", "none",
+           *VARIANTS[variant][0]]
     if a.image_size:
         cmd += ["--image-size", a.image_size]
     if a.backbone_weights:

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The shipped default model (gsvisloc_cli/weights/default.*), as the README says: a single-scene model of the
 # dev room (synth seed 7, given as scene.ply + sparse/0 + images, every 8th view held out), trained by the
-# default recipe for MINUTES (default 30), packaged under the name `default` with the near-peak read-out: the
-# start of `gsvisloc train --init-from default`. Fine-tuning it beat training from scratch on rooms it never saw,
+# default recipe from random weights (--init-from none: it cannot start from itself) for MINUTES (default 30),
+# packaged under the name `default` with the near-peak read-out: the start of every `gsvisloc train` run
+# (--init-from auto). Fine-tuning it beat training from scratch on rooms it never saw,
 # where the cross-scene model of the first design (scripts/cross_model.sh) did not (EXPERIMENTS.md); no
 # cross-scene model of the current design has been trained yet. Not the demo room, so that `gsvisloc demo
 # --cross-scene` shows it on a room it never saw.
@@ -16,6 +17,6 @@ mkdir -p "$work"
 [ -d "$work/src_room7" ] || gsvisloc synth "$work/src_room7" --kind room --seed 7 --views 150 --test-views 1 -q
 [ -d "$work/room7" ] || python3 "$here/user_scene.py" "$work/src_room7" "$work/room7"
 [ -f "$work/room7_run/last.safetensors" ] || gsvisloc train --scenes "$work/room7" -o "$work/room7_run" \
-    --minutes "$minutes" --snapshot-minutes 15
+    --minutes "$minutes" --snapshot-minutes 15 --init-from none
 python3 "$here/package_model.py" "$work/room7_run/last.safetensors" --fine-readout peak \
-    --note "default model, a single-scene model of the dev room: bash scripts/default_model.sh WORK $minutes (synth room seed 7, 150 views, every 8th held out; gsvisloc train --scenes WORK/room7 -o WORK/room7_run --minutes $minutes, the default recipe; packaged at $rev), the start for fine-tuning on a new scene (train --init-from default); README and EXPERIMENTS.md give its figures"
+    --note "default model, a single-scene model of the dev room: bash scripts/default_model.sh WORK $minutes (synth room seed 7, 150 views, every 8th held out; gsvisloc train --scenes WORK/room7 -o WORK/room7_run --minutes $minutes --init-from none, the default recipe from random weights; packaged at $rev), the start for fine-tuning on a new scene (train --init-from default); README and EXPERIMENTS.md give its figures"

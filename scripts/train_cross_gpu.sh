@@ -37,7 +37,7 @@ echo "scenes made in $(( $(date +%s) - t0 )) s" | tee "$out/train.log"
 args=()
 for s in "$work"/cross/train/*; do args+=(--scenes "$s"); done
 init=${INIT:-demo_room}
-[ "$init" = none ] || args+=(--init-from "$init")
+args+=(--init-from "$init")
 # shellcheck disable=SC2086
 $GSVISLOC train "${args[@]}" --test-scenes "$work/cross/val/room41" --test-scenes "$work/cross/val/object51" \
   --mode cross --preset "${PRESET:-cpu}" -o "$work/run" --minutes "$minutes" --batch-size "${BATCH:-8}" \

@@ -471,6 +471,53 @@ def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
     assert r.exit_code == 2 and "not found" in r.output
 
 
+def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_differs(tiny_synth, tmp_path):
+    """`train` with no --init-from (auto) starts from the shipped default model: the run records its sha256 and,
+    one warm-up step later, its weights are the shipped ones to within the step's size (random weights are not);
+    `--init-from none`, a --set that changes the architecture, or --backbone-weights give random weights and
+    say so; a folder made with random weights resumes under the auto default."""
+    import json
+
+    from safetensors.torch import load_file
+    from typer.testing import CliRunner
+
+    from gsvisloc_cli.app import app
+    from gsvisloc_cli.weights import shipped_model
+    from stages.artifacts import sha256_file
+
+    shipped = load_file(str(shipped_model("default")))
+    digest = sha256_file(shipped_model("default"))
+
+    def run(name, *flags):
+        r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / name),
+                                     "--image-size", "160x120", "--minutes", "0", *flags])
+        assert r.exit_code == 0, r.output
+        meta = json.loads((tmp_path / name / "last.json").read_text())
+        weights = load_file(str(tmp_path / name / "last.safetensors"))
+        drift = max((weights[k].float() - shipped[k].float()).abs().max().item() for k in shipped
+                    if k in weights and weights[k].shape == shipped[k].shape and shipped[k].is_floating_point()
+                    and "running_" not in k)  # weights, not batch-norm statistics (a step may move those far)
+        return r.output, meta["train"]["config"]["init_from"], drift
+
+    out, init, drift = run("auto")
+    assert "starting from the shipped default model" in out and init == digest
+    assert drift < 1e-3  # one Adam step at the warm-up rate moves a weight by at most about that rate (<= 1e-3)
+    out, init, drift = run("none", "--init-from", "none")
+    assert init is None and drift > 0.05 and "shipped" not in out
+    out, init, drift = run("arch", "--set", "attn_pairs=2")
+    assert init is None and drift > 0.05
+    assert "random initialisation (--init-from auto): this run's model differs from the shipped default's " \
+           "(attn_pairs)" in out
+    (tmp_path / "imagenet.safetensors").write_bytes(b"")  # not read: the message comes before the model is built
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "bb"), "--minutes", "0",
+                                 "--backbone-weights", str(tmp_path / "imagenet.safetensors")])
+    assert "random initialisation (--init-from auto): --backbone-weights given" in r.output
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "none"), "--image-size",
+                                 "160x120", "--minutes", "0.05", "--resume", "-q"])
+    assert r.exit_code == 0, r.output  # recorded init_from None: not refused as "made with other settings"
+    assert json.loads((tmp_path / "none" / "last.json").read_text())["train"]["config"]["init_from"] is None
+
+
 def test_several_scenes_every_view_once_per_epoch_in_one_scene_batches(tiny_synth, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -564,3 +611,4 @@ def test_train_cross_gpu_script_first_steps_on_cpu(tmp_path, init):
     assert model.cfg.name == "cpu"
     settings = (model.cfg.scene_features, model.cfg.attn_backend, meta["train"]["config"]["colour_aug"])
     assert settings == (("invariant", "mixed", 1.0) if init == "none" else ("raw", "linear", 0.0))
+    assert (meta["train"]["config"]["init_from"] is None) == (init == "none")

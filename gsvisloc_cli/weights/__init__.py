@@ -1,7 +1,7 @@
 """The shipped models in this folder (README "The shipped model"), each NAME.safetensors + NAME.json:
 
 - ``default``: a single-scene model of the dev room (``scripts/default_model.sh``), the default ``--model`` of every
-  command and the start of ``train --init-from default``;
+  command and the start of every ``train`` run (``--init-from auto``);
 - ``demo_room``: the demo room's single-scene model (trained on its mapping views by the default recipe,
   ``scripts/demo_model.sh``), used by ``gsvisloc demo``.
 """

@@ -34,9 +34,11 @@ def save(tr, tag: str = "last") -> Path | None:
                   "param_groups": groups}})
 
 
-def _same_architecture(saved, mcfg) -> bool:
+def architecture_diff(saved, mcfg) -> list[str]:
+    """The model settings in which a saved model's config and a run's differ, the inference-only ones aside
+    (empty: the saved weights fit the run's model)."""
     keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY}
-    return saved.with_(**keep) == mcfg
+    return _differing(saved.with_(**keep).to_json(), mcfg.to_json())
 
 
 def _differing(then: dict, now: dict) -> list[str]:
@@ -87,9 +89,8 @@ def init_weights(tr, path: Path) -> None:
     from ..nets.weights import checkpoint_paths, load_model, read_model_json
 
     saved = ModelConfig.from_json(read_model_json(path))
-    if not _same_architecture(saved, tr.mcfg):
-        keep = {k: getattr(tr.mcfg, k) for k in INFERENCE_ONLY}
-        diff = _differing(saved.with_(**keep).to_json(), tr.mcfg.to_json())
+    diff = architecture_diff(saved, tr.mcfg)
+    if diff:
         raise InputError(f"--init-from: the checkpoint's model differs from this run's ({', '.join(diff)})", path)
     digest = sha256_file(checkpoint_paths(path)[0])
     if tr.cfg.init_from != digest:
