@@ -61,8 +61,8 @@ def train_cmd(
                                        "changes it, no --backbone-weights), else random weights; it says which. "
                                        "none: random weights (training from scratch). default or a checkpoint: "
                                        "that model, whose architecture the run takes (--set model keys on top "
-                                       "must not change it). Starting from the shipped model is the faster way "
-                                       "into a new scene (README, EXPERIMENTS.md)."),
+                                       "must not change it). The shipped model was measured the faster start "
+                                       "into a new room, not into an orbit object (README, EXPERIMENTS.md)."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
     settings: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE",
                                                  help="Any training or model setting, for experiments (e.g. "
@@ -189,8 +189,8 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
     """``--init-from`` -> (checkpoint to start from or None, the sha256 to record when None, a line to print).
 
     ``auto`` starts from the shipped default model when the run's model (the preset with the --set model keys
-    and the ablation switches) has its architecture: measured faster into a new scene than random weights at
-    every budget (EXPERIMENTS.md). A resumed run keeps what its folder recorded (its checkpoint replaces the
+    and the ablation switches) has its architecture: measured ahead of random weights at equal steps on every
+    new room tried, level on an orbit object (EXPERIMENTS.md). A resumed run keeps what its folder recorded (its checkpoint replaces the
     weights anyway), so that folders made before auto existed, or with --init-from none, resume unchanged."""
     import json
 
