@@ -84,12 +84,12 @@ def train_cmd(
     train_set, model_set = _parse_settings(settings or [])
     ablate = {k: v for k, v in (("scene_encoder", scene_encoder), ("align", False if no_align else None),
                                 ("fine_level", False if coarse_only else None)) if v is not None}
-    init_path, recorded, note = _resolve_init(init_from, preset, model_set, ablate, backbone_weights,
+    init_path, init_digest, note = _resolve_init(init_from, preset, model_set, ablate, backbone_weights,
                                               output if resume else None)
     cfg = TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
                                  image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
                                  schedule=schedule, augment=augment, minutes=minutes, **ablate,
-                                 init_from=recorded if init_path is None else _sha256(init_path))
+                                 init_from=init_digest)
     cfg = cfg.with_(**train_set)
     model_config = None
     if model_set or init_path is not None:
@@ -186,18 +186,20 @@ def _parse_settings(items: list[str]) -> tuple[dict, dict]:
 
 def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbone_weights: str | None,
                   resumed: Path | None) -> tuple[Path | None, str | None, str | None]:
-    """``--init-from`` -> (checkpoint to start from or None, the sha256 to record when None, a line to print).
+    """``--init-from`` -> (checkpoint to start from or None, the sha256 the run records, a line to print).
 
     ``auto`` starts from the shipped default model when the run's model (the preset with the --set model keys
     and the ablation switches) has its architecture: measured ahead of random weights at equal steps on every
-    new room tried, level on an orbit object (EXPERIMENTS.md). A resumed run keeps what its folder recorded (its checkpoint replaces the
-    weights anyway), so that folders made before auto existed, or with --init-from none, resume unchanged."""
+    new room tried, level on an orbit object (EXPERIMENTS.md). A resumed run keeps what its folder recorded
+    (its checkpoint replaces the weights anyway), so that folders made before auto existed, or with --init-from
+    none, resume unchanged. Each checkpoint file is hashed once here."""
     import json
 
     if value == "none":
         return None, None, None
     if value != "auto":
-        return _init_path(value), None, None
+        path = _init_path(value)
+        return path, _sha256(path), None
     from stages.nets.config import ModelConfig
     from stages.nets.config import preset as model_preset
     from stages.nets.weights import read_model_json
@@ -208,8 +210,8 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
     shipped = shipped_model("default")
     if resumed is not None and (resumed / "last.json").is_file():
         recorded = json.loads((resumed / "last.json").read_text())["train"]["config"].get("init_from")
-        if shipped is not None and recorded == _sha256(shipped):
-            return shipped, None, None  # as --init-from default: the run keeps the shipped model's architecture
+        if recorded is not None and shipped is not None and recorded == _sha256(shipped):
+            return shipped, recorded, None  # as --init-from default: the run keeps the shipped model's architecture
         return None, recorded, None
     scratch = "random initialisation (--init-from auto): "
     if shipped is None:
@@ -226,8 +228,8 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
         return None, None, scratch + f"the shipped default model is of the {saved.name} preset"
     if diff:
         return None, None, scratch + f"this run's model differs from the shipped default's ({', '.join(diff)})"
-    return shipped, None, ("starting from the shipped default model (fine-tuning; --init-from none trains from "
-                           "random weights)")
+    return shipped, _sha256(shipped), ("starting from the shipped default model (fine-tuning; --init-from none trains "
+                                        "from random weights)")
 
 
 def _init_path(value: str) -> Path:
