@@ -2,7 +2,8 @@
 
 Computed once per (scene, model) and cached: ``/points (N_g, 3)`` are the encoder's last-stage points Q and
 ``/features (N_g, C_c)`` their features F_s. The chosen voxel sizes, radii and the positional-encoding frame
-(robust centre and extent) are stored as attributes, so that nothing assumes metres.
+(robust centre and extent) are stored as attributes, so that nothing assumes metres (a model of the adaptive
+point layout gives each point its own size; the attributes then hold each stage's median).
 
 A scene with more Gaussians than the model takes is encoded as ``samples`` subsamples (seeds ``seed``,
 ``seed + 1``, ...), stored one after the other in the same datasets: attribute ``sample_sizes (K,)`` says how

@@ -12,7 +12,8 @@ from stages.nets.config import PRESETS, ModelConfig, preset
 from stages.nets.kpconv import KPConv, kernel_points
 from stages.nets.matching import FineMatching, dual_softmax, mutual_nearest, window_coords
 from stages.nets.model import IN_DIM, GSVisLoc, gaussian_features, prepare_scene
-from stages.nets.pointops import build_pyramid, grid_subsample, radius_neighbors, voxel_for_count
+from stages.nets.pointops import (build_adaptive_pyramid, build_pyramid, grid_subsample, octree_leaves,
+                                  radius_neighbors, voxel_for_count)
 from stages.nets.weights import load_model, save_model
 
 
@@ -107,6 +108,85 @@ def test_kpconv_is_scale_invariant(rng):
     b = conv(torch.tensor(s * 7), torch.tensor(s * 7), torch.tensor(nb), x, 2.1)
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
+
+
+def test_radius_neighbors_take_a_radius_per_query(rng):
+    s = rng.uniform(0, 1, (300, 3)).astype(np.float32)
+    q = rng.uniform(0, 1, (40, 3)).astype(np.float32)
+    r = rng.uniform(0.05, 0.3, 40)
+    nb = radius_neighbors(q, np.array([40]), s, np.array([300]), r, 12)
+    for m in range(40):
+        d = np.linalg.norm(s - q[m], axis=1)
+        want = np.argsort(d, kind="stable")[:12][np.sort(d)[:12] <= r[m]]
+        got = nb[m][nb[m] < 300]
+        assert list(got) == list(want)
+
+
+def test_kpconv_with_a_radius_per_query_matches_brute_force(rng):
+    s = rng.uniform(0, 1, (40, 3)).astype(np.float32)
+    q = s[:15]
+    radius = rng.uniform(0.2, 0.5, 15).astype(np.float32)
+    nb = radius_neighbors(q, np.array([15]), s, np.array([40]), radius, 10)
+    x = rng.normal(size=(40, 6)).astype(np.float32)
+    conv = KPConv(6, 5, chunk=4)
+    torch.nn.init.normal_(conv.weight)
+    got = conv(torch.tensor(q), torch.tensor(s), torch.tensor(nb), torch.tensor(x), torch.tensor(radius))
+    W = conv.weight.detach().numpy()
+    for m in range(15):  # each query against the reference at its own radius
+        want = kpconv_reference(q[m:m + 1], s, nb[m:m + 1], x, W, kernel_points(float(radius[m])).numpy(),
+                                conv.sigma * radius[m])
+        np.testing.assert_allclose(got[m:m + 1].detach().numpy(), want, rtol=1e-4, atol=1e-5)
+
+
+def test_octree_leaves_partition_the_cloud_into_nested_cells_of_at_most_cap_points(rng):
+    pts = np.concatenate([rng.normal(0, 0.05, (3000, 3)), rng.uniform(-4, 4, (1000, 3))]).astype(np.float32)
+    cents, edges, leaf_of = octree_leaves(pts, cap=25)
+    counts = np.bincount(leaf_of, minlength=len(cents))
+    assert counts.min() >= 1 and counts.sum() == len(pts) and counts.max() <= 25
+    for k in rng.choice(len(cents), 50, replace=False):  # a barycentre of its members, which lie in its cube
+        members = pts[leaf_of == k].astype(np.float64)
+        np.testing.assert_allclose(cents[k], members.mean(0), atol=1e-5)
+        assert np.ptp(members, axis=0).max() <= edges[k] * (1 + 1e-5)
+    assert np.median(edges[leaf_of[:3000]]) < np.median(edges[leaf_of[3000:]]) / 8  # small where dense
+
+
+def test_adaptive_pyramid_puts_the_points_where_the_gaussians_are(rng):
+    """An object (half the points, in a ball of radius 0.5) before a backdrop 10x wider: a uniform grid gives the
+    object a few per cent of its last-stage points; the adaptive layout about its share of the input."""
+    obj = rng.normal(0, 0.2, (20000, 3)).clip(-0.5, 0.5)
+    dome = rng.normal(size=(20000, 3))
+    dome = 5 * dome / np.linalg.norm(dome, axis=1, keepdims=True)
+    pts = np.concatenate([obj, dome]).astype(np.float32)
+    on_obj = lambda p: float(np.mean(np.linalg.norm(p, axis=1) < 1))  # noqa: E731
+    grid = build_pyramid(pts, np.array([len(pts)]), 3, voxel_for_count(pts, 1000), 2.5, [24, 24, 24])
+    ad = build_adaptive_pyramid(pts, 3, 1000, 2.5, [24, 24, 24])
+    assert on_obj(grid.points[-1]) < 0.1
+    assert 0.3 < on_obj(ad.points[-1]) < 0.7 and 800 <= len(ad.points[-1]) <= 1200
+    assert 3000 <= len(ad.points[1]) <= 5000  # four times as many at the stage before
+    r_obj, r_dome = (np.median(ad.point_radii[-1][m]) for m in
+                     (np.linalg.norm(ad.points[-1], axis=1) < 1, np.linalg.norm(ad.points[-1], axis=1) > 3))
+    assert r_obj < r_dome / 4  # a point's neighbourhood follows the density
+    fill = [(nb < len(ad.points[s])).sum(1).mean() for s, nb in enumerate(ad.neighbors)]
+    assert min(fill) > 8  # the radii give every stage real neighbourhoods
+    np.testing.assert_allclose(ad.pool_radii[0], ad.point_radii[1] / 2)
+    scaled = build_adaptive_pyramid(pts * 10, 3, 1000, 2.5, [24, 24, 24])  # unit-free
+    np.testing.assert_allclose(scaled.point_radii[-1], 10 * ad.point_radii[-1], rtol=1e-5)
+
+
+def test_the_adaptive_layout_is_a_model_setting_that_encodes_and_is_recorded():
+    cfg = small(preset("cpu")).with_(point_layout="adaptive")
+    g = random_gaussians(3000, 2, seed=3)
+    sc = prepare_scene(g, cfg)
+    assert sc.pyramid.point_radii is not None and 150 <= len(sc.pyramid.points[-1]) <= 250
+    assert prepare_scene(g, small(preset("cpu"))).pyramid.point_radii is None  # the grid stays the default
+    net = make(cfg)
+    with torch.no_grad():
+        Q, F, A = net.encode_scene(sc)
+    assert Q.shape[0] == F.shape[0] == len(sc.pyramid.points[-1]) and torch.isfinite(F).all()
+    assert ModelConfig.from_json(cfg.to_json()).point_layout == "adaptive"
+    assert "point_layout" not in preset("cpu").to_json()  # omitted at its default: old JSON stays the same
+    with pytest.raises(ValueError, match="point_layout"):
+        preset("cpu").with_(point_layout="octree")
 
 
 def test_training_reuses_the_scene_geometry_with_the_same_outputs_and_gradients():

@@ -8,7 +8,8 @@ SCENE_ENCODERS = ("kpconv", "linear")
 ATTN_BACKENDS = ("full", "linear", "mixed")  # stages.nets.attention.layer_backend says what each does
 # fields left out of a model's JSON at their defaults (the full model, the first design), so that its JSON and
 # the artifacts' recorded config are what they were before the field existed
-OMITTED_AT_DEFAULT = ("scene_encoder", "align", "fine_level", "attn_shared", "fine_readout", "scene_features")
+OMITTED_AT_DEFAULT = ("scene_encoder", "align", "fine_level", "attn_shared", "fine_readout", "scene_features",
+                      "point_layout")
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,9 @@ class ModelConfig:
     kp_dims: tuple[int, int, int] = (128, 256, 512)
     kp_groups: int = 32
     num_points: int = 8192   # target N_g: the last stage's voxel size is chosen to give about this many points
+    point_layout: str = "grid"  # where the encoder's points of each stage are: grid (a uniform voxel grid, the
+    #                             paper's KPConv) | adaptive (octree leaves of about equal Gaussian counts, each
+    #                             point with its own radius: points follow the Gaussians, not the space)
     conv_radius: float = 2.5  # KPConv radius in voxels of each stage
     max_neighbors: tuple[int, int, int] = (32, 32, 32)
     # alignment and matching
@@ -63,7 +67,7 @@ class ModelConfig:
             raise ValueError(f"attn_backend {self.attn_backend!r}: expected one of {', '.join(ATTN_BACKENDS)}")
         for k, ok in (("anchor", ("centroid", "gaussian")), ("fine_query", ("coarse", "anchor")),
                       ("window_origin", ("corner", "centre")), ("fine_readout", ("mean", "peak")),
-                      ("scene_features", ("raw", "invariant"))):
+                      ("scene_features", ("raw", "invariant")), ("point_layout", ("grid", "adaptive"))):
             if getattr(self, k) not in ok:
                 raise ValueError(f"{k} {getattr(self, k)!r}: expected one of {', '.join(ok)}")
         if self.fine_query == "anchor" and self.anchor != "gaussian":

@@ -40,15 +40,22 @@ class KPConv(nn.Module):
         self.chunk = chunk
 
     def influence(self, q_pts_M3: torch.Tensor, s_pts_N3: torch.Tensor, neighbors_MH: torch.Tensor,
-                  radius: float) -> torch.Tensor:
+                  radius: float | torch.Tensor) -> torch.Tensor:
         """(M, K, H) kernel influence of each neighbour on each kernel point: geometry only (no weights), so one
-        result serves every KPConv with the same points, neighbours and radius."""
+        result serves every KPConv with the same points, neighbours and radius (one, or one per query (M,))."""
         with torch.no_grad():
-            s_pts = torch.cat([s_pts_N3, s_pts_N3.new_full((1, 3), 1e6)], 0) / radius  # (N+1, 3), shadow far away
-            q_pts = q_pts_M3 / radius
+            per_query = torch.is_tensor(radius) and radius.ndim > 0
+            r = radius if per_query else float(radius)
+            s_pts = torch.cat([s_pts_N3, s_pts_N3.new_full((1, 3), 1e6)], 0)  # (N+1, 3), shadow far away
+            if not per_query:  # the same result as the division below, in the order earlier models ran it
+                s_pts, q_pts = s_pts / r, q_pts_M3 / r
+            else:
+                q_pts = q_pts_M3
             outs = []
             for a in range(0, q_pts.shape[0], self.chunk):
                 rel = s_pts[neighbors_MH[a:a + self.chunk]] - q_pts[a:a + self.chunk, None, :]  # (m, H, 3)
+                if per_query:
+                    rel = rel / r[a:a + self.chunk, None, None]
                 dist = torch.linalg.norm(rel[:, :, None, :] - self.kernel, dim=-1)  # (m, H, K)
                 outs.append(torch.clamp(1.0 - dist / self.sigma, min=0.0).transpose(1, 2))  # (m, K, H)
             K, H = self.kernel.shape[0], neighbors_MH.shape[1]
@@ -78,8 +85,9 @@ class KPConv(nn.Module):
             feats, outs = _pad(feats_NC), []
             for a in range(0, q_pts_M3.shape[0], self.chunk):
                 inds = neighbors_MH[a:a + self.chunk]  # (m, H)
+                r = radius[a:a + self.chunk] if torch.is_tensor(radius) and radius.ndim > 0 else radius
                 w = influence[a:a + self.chunk] if influence is not None else \
-                    self.influence(q_pts_M3[a:a + self.chunk], s_pts_N3, inds, radius)  # (m, K, H)
+                    self.influence(q_pts_M3[a:a + self.chunk], s_pts_N3, inds, r)  # (m, K, H)
                 outs.append(torch.bmm(w, feats[inds]).reshape(-1, K * Cin) @ W)  # (m, Cout)
             out = torch.cat(outs, 0) if outs else feats_NC.new_zeros((0, Cout))
         count = (neighbors_MH < N).sum(1, keepdim=True).clamp(min=1)  # (M, 1)
@@ -169,13 +177,16 @@ class KPFCNNEncoder(nn.Module):
                                  ResidualBlock(c3, c3, groups)])
 
     def forward(self, feats_NC: torch.Tensor, points: list[torch.Tensor], neighbors: list[torch.Tensor],
-                pools: list[torch.Tensor], lengths: list[list[int]], radii: list[float], cache: dict | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+                pools: list[torch.Tensor], lengths: list[list[int]], radii: list, cache: dict | None = None,
+                pool_radii: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``cache``: a dict kept with one scene input (empty the first time), where what depends only on the
         scene (each neighbourhood's kernel influences, the first layer's weighted input, which has no weights
         before it) is stored and read back, so that training steps on the same scene input skip it (the stage-0
-        geometry was ~half of the encoder's forward time at 80K Gaussians, BENCHMARKS.md). Same result."""
+        geometry was ~half of the encoder's forward time at 80K Gaussians, BENCHMARKS.md). Same result.
+        ``radii[s]`` is stage s's KPConv radius, one or one per point; ``pool_radii[s]`` that of each stage-(s+1)
+        point's pooling from stage s (None: ``radii[s]``, the uniform pyramid's)."""
         p, nb, pl, ln, r = points, neighbors, pools, lengths, radii
+        pr = pool_radii if pool_radii is not None else r[:-1]
         c = cache
 
         def infl(key, conv, q, s_, n, rad):  # None without a cache: each KPConv computes its own, chunk by chunk
@@ -190,8 +201,8 @@ class KPFCNNEncoder(nn.Module):
         x = self.s1[0](p[0], p[0], nb[0], feats_NC, r[0], ln[0], gathered=None if c is None else c["input"])
         x = x1 = self.s1[1](p[0], p[0], nb[0], x, r[0], ln[0], ln[0], influence=i0)  # (N0, c1)
         for s, blocks in ((1, self.s2), (2, self.s3)):
-            ip = infl(("pool", s), blocks[0].conv, p[s], p[s - 1], pl[s - 1], r[s - 1])
-            x = blocks[0](p[s], p[s - 1], pl[s - 1], x, r[s - 1], ln[s], ln[s - 1], influence=ip)  # pool to s
+            ip = infl(("pool", s), blocks[0].conv, p[s], p[s - 1], pl[s - 1], pr[s - 1])
+            x = blocks[0](p[s], p[s - 1], pl[s - 1], x, pr[s - 1], ln[s], ln[s - 1], influence=ip)  # pool to s
             i_s = infl(("nb", s), blocks[1].conv, p[s], p[s], nb[s], r[s])
             for blk in blocks[1:]:
                 x = blk(p[s], p[s], nb[s], x, r[s], ln[s], ln[s], influence=i_s)

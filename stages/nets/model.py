@@ -38,7 +38,7 @@ from .config import ModelConfig
 from .image import ImageEncoder
 from .kpconv import KPFCNNEncoder
 from .matching import CoarseMatching, FineMatching
-from .pointops import Pyramid, build_pyramid, voxel_for_count
+from .pointops import Pyramid, build_adaptive_pyramid, build_pyramid, voxel_for_count
 
 IN_DIM = 1 + 1 + 48 + 4 + 3  # constant, opacity, SH (degree 3, zero-padded), quaternion, log-scale
 # the encoder's input width per ModelConfig.scene_features ("invariant": constant, opacity, DC colour, sorted
@@ -109,7 +109,10 @@ class SceneInput:
         T = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
         p = self.pyramid
         d = dict(feats=T(self.features_NF), points=[T(x) for x in p.points], neighbors=[T(x) for x in p.neighbors],
-                 pools=[T(x) for x in p.pools], lengths=[x.tolist() for x in p.lengths], radii=list(p.radii))
+                 pools=[T(x) for x in p.pools], lengths=[x.tolist() for x in p.lengths], radii=list(p.radii),
+                 pool_radii=None)
+        if p.point_radii is not None:  # the adaptive layout: a radius per point
+            d["radii"], d["pool_radii"] = [T(x) for x in p.point_radii], [T(x) for x in p.pool_radii]
         if self.sample_ids is not None:
             d["sample_ids"] = T(self.sample_ids)
         if self.anchor_ids is not None:
@@ -133,12 +136,18 @@ def sample_gaussians(pyramid: Pyramid) -> np.ndarray:
 
 
 def prepare_scene(g: Gaussians, cfg: ModelConfig, seed: int = 0) -> SceneInput:
-    """Subsample to cfg.num_gaussians (seeded), choose voxel sizes for about cfg.num_points final points."""
+    """Subsample to cfg.num_gaussians (seeded), then build the encoder's points for about cfg.num_points final
+    ones: voxel sizes of a uniform grid (point_layout "grid") or octree leaves that follow the Gaussians
+    ("adaptive"; their median sizes stand for the stage's voxel in the scale features and the GT tolerance)."""
     if len(g) > cfg.num_gaussians:
         rows = np.sort(np.random.default_rng(seed).choice(len(g), cfg.num_gaussians, replace=False))
         g = g.subset(rows)
-    final_voxel = voxel_for_count(g.means_N3, cfg.num_points)
-    pyr = build_pyramid(g.means_N3, np.array([len(g)]), 3, final_voxel, cfg.conv_radius, list(cfg.max_neighbors))
+    if cfg.point_layout == "adaptive":
+        pyr = build_adaptive_pyramid(g.means_N3, 3, cfg.num_points, cfg.conv_radius, list(cfg.max_neighbors))
+    else:
+        final_voxel = voxel_for_count(g.means_N3, cfg.num_points)
+        pyr = build_pyramid(g.means_N3, np.array([len(g)]), 3, final_voxel, cfg.conv_radius,
+                            list(cfg.max_neighbors))
     lo, hi = np.percentile(g.means_N3, [1, 99], axis=0)
     extent = float(np.linalg.norm(hi - lo)) or 1.0
     ids = sample_gaussians(pyr) if cfg.scene_encoder == "linear" else None
@@ -206,7 +215,7 @@ class GSVisLoc(nn.Module):
             ids = t["sample_ids"]
             return t["points"][0][ids], self.scene_encoder(t["feats"][ids]), None
         f, f1 = self.scene_encoder(t["feats"], t["points"], t["neighbors"], t["pools"], t["lengths"], t["radii"],
-                                   cache=self._geometry_cache(scene, t["feats"]))
+                                   cache=self._geometry_cache(scene, t["feats"]), pool_radii=t["pool_radii"])
         if self.cfg.anchor == "centroid":
             return t["points"][-1], self.scene_proj(f), None
         if "anchor_ids" not in t:

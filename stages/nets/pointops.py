@@ -65,11 +65,13 @@ def voxel_for_count(points_N3: np.ndarray, target: int, iters: int = 18) -> floa
 
 
 def radius_neighbors(queries_M3: np.ndarray, q_lengths_B: np.ndarray, supports_N3: np.ndarray,
-                     s_lengths_B: np.ndarray, radius: float, max_neighbors: int) -> np.ndarray:
+                     s_lengths_B: np.ndarray, radius: float | np.ndarray, max_neighbors: int) -> np.ndarray:
     """(M, H) indices of up to ``max_neighbors`` nearest supports within ``radius`` (closest first), per cloud.
 
-    Missing neighbours are the shadow index ``len(supports_N3)``.
+    ``radius`` is one for all queries or one per query (M,). Missing neighbours are the shadow index
+    ``len(supports_N3)``.
     """
+    per_query = np.ndim(radius) > 0
     shadow = len(supports_N3)
     out = np.full((len(queries_M3), max_neighbors), shadow, np.int64)
     for (qa, qb), (sa, sb) in zip(_splits(q_lengths_B), _splits(s_lengths_B)):
@@ -77,9 +79,12 @@ def radius_neighbors(queries_M3: np.ndarray, q_lengths_B: np.ndarray, supports_N
             continue
         tree = cKDTree(supports_N3[sa:sb])
         k = min(max_neighbors, sb - sa)
-        dist, idx = tree.query(queries_M3[qa:qb], k=k, distance_upper_bound=radius, workers=-1)
+        bound = float(np.max(radius[qa:qb])) if per_query else radius
+        dist, idx = tree.query(queries_M3[qa:qb], k=k, distance_upper_bound=bound, workers=-1)
         dist, idx = dist.reshape(qb - qa, k), idx.reshape(qb - qa, k)
         valid = np.isfinite(dist)
+        if per_query:
+            valid &= dist <= np.asarray(radius[qa:qb])[:, None]
         out[qa:qb, :k] = np.where(valid, idx + sa, shadow)
     return out
 
@@ -101,6 +106,10 @@ class Pyramid:
     pools: list[np.ndarray]
     voxels: list[float]
     radii: list[float]
+    # the adaptive layout (build_adaptive_pyramid): each point's own KPConv radius per stage, and the radius of
+    # each stage-(s+1) point's pooling neighbourhood in stage s; voxels and radii then hold their medians
+    point_radii: list[np.ndarray] | None = None
+    pool_radii: list[np.ndarray] | None = None
 
 
 def build_pyramid(points_N3: np.ndarray, lengths_B: np.ndarray, num_stages: int, final_voxel: float,
@@ -121,3 +130,91 @@ def build_pyramid(points_N3: np.ndarray, lengths_B: np.ndarray, num_stages: int,
     pools = [radius_neighbors(pts[s + 1], lens[s + 1], pts[s], lens[s], radii[s], max_neighbors[s])
              for s in range(num_stages - 1)]
     return Pyramid(pts, lens, neighbors, pools, voxels, radii)
+
+
+def octree_leaves(points_N3: np.ndarray, cap: float, levels: int = 14) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split the cloud's bounding cube into octants until each holds at most ``cap`` points (or ``levels``
+    halvings are done): (barycentres (M, 3) float32, edge length of each leaf (M,), each point's leaf (N,)).
+
+    The voxels of level l are those of the uniform grid of size edge / 2^l (the same origin), so the leaves nest.
+    """
+    p = points_N3.astype(np.float64)
+    lo = p.min(0)
+    edge = float(np.max(p.max(0) - lo)) * (1 + 1e-6) or 1.0
+    leaf_of = np.empty(len(p), np.int64)
+    cents, sizes = [], []
+    todo, n_leaves = np.arange(len(p)), 0
+    for level in range(levels + 1):
+        if len(todo) == 0:
+            break
+        v = edge / 2 ** level
+        ijk = np.floor((p[todo] - lo) / v).astype(np.int64)
+        keys = (ijk[:, 0] * (2 ** level) + ijk[:, 1]) * (2 ** level) + ijk[:, 2]
+        _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        done = counts <= cap if level < levels else np.ones(len(counts), bool)
+        new_id = np.full(len(counts), -1, np.int64)
+        new_id[done] = n_leaves + np.arange(int(done.sum()))
+        here = done[inv]
+        members, groups = todo[here], new_id[inv[here]]
+        leaf_of[members] = groups
+        k = int(done.sum())
+        sums = np.stack([np.bincount(groups - n_leaves, weights=p[members, d], minlength=k) for d in range(3)], 1)
+        cents.append(sums / counts[done][:, None])
+        sizes.append(np.full(k, v))
+        n_leaves += k
+        todo = todo[~here]
+    return (np.concatenate(cents).astype(np.float32), np.concatenate(sizes).astype(np.float32), leaf_of)
+
+
+def leaves_for_count(points_N3: np.ndarray, target: int, iters: int = 20, tol: float = 0.01
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The octree leaves (octree_leaves) whose number is about ``target`` (within ``tol`` of it, or the nearest
+    of ``iters`` tries): bisection on the cap (log scale)."""
+    lo, hi = 0.0, float(np.log(max(len(points_N3), 2)))
+    best = None
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        out = octree_leaves(points_N3, float(np.exp(mid)))
+        if best is None or abs(len(out[0]) - target) < abs(len(best[0]) - target):
+            best = out
+        if abs(len(out[0]) - target) <= tol * target:
+            break
+        if len(out[0]) > target:
+            lo = mid
+        else:
+            hi = mid
+    return best
+
+
+def build_adaptive_pyramid(points_N3: np.ndarray, num_stages: int, final_count: int, conv_radius: float,
+                           max_neighbors: list[int], ratio: int = 4) -> Pyramid:
+    """A pyramid of one cloud whose points follow the density of the input (octree leaves of about equal
+    point counts: ``final_count`` last-stage points, ``ratio`` times more at each stage before) instead of
+    filling space evenly, each with its own KPConv radius: ``conv_radius`` times its leaf's edge (a stage-0
+    point: half the edge of its stage-1 leaf, as the uniform pyramid's stage-0 voxel is half of stage 1's).
+
+    A uniform grid spends its points on space: on an object before a large backdrop most points land on the
+    backdrop (EXPERIMENTS.md: 38 of 2,048 on the object, whose 18 densest points held half the Gaussians).
+    Here a region gets points in proportion to its Gaussians; a point's neighbourhood scales with its leaf.
+    A stage-(s+1) point pools stage s within half its own radius (the uniform pyramid's radius of stage s).
+    """
+    pts = [points_N3.astype(np.float32)]
+    sizes: list[np.ndarray] = [None]  # filled below for stage 0
+    leaf_of_first = None
+    for s in range(1, num_stages):
+        c, e, leaf_of = leaves_for_count(points_N3, final_count * ratio ** (num_stages - 1 - s))
+        pts.append(c)
+        sizes.append(e)
+        if s == 1:
+            leaf_of_first = leaf_of
+    sizes[0] = sizes[1][leaf_of_first] / 2 if num_stages > 1 else np.full(len(points_N3), 1.0, np.float32)
+    radii = [(conv_radius * e).astype(np.float32) for e in sizes]
+    lens = [np.array([len(p)], np.int64) for p in pts]
+    neighbors = [radius_neighbors(pts[s], lens[s], pts[s], lens[s], radii[s], max_neighbors[s])
+                 for s in range(num_stages)]
+    pool_r = [radii[s + 1] / 2 for s in range(num_stages - 1)]
+    pools = [radius_neighbors(pts[s + 1], lens[s + 1], pts[s], lens[s], pool_r[s], max_neighbors[s])
+             for s in range(num_stages - 1)]
+    return Pyramid(pts, lens, neighbors, pools, [float(np.median(e)) for e in sizes],
+                   [float(np.median(r)) for r in radii], radii, pool_r)

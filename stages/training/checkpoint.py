@@ -11,6 +11,9 @@ from .config import TrainConfig, trajectory
 # settings of the model config that change inference only, never a weight: a checkpoint that differs in them
 # still fine-tunes or resumes (its value is replaced by the run's)
 INFERENCE_ONLY = ("threshold", "image_width", "image_height", "fine_readout")
+# settings of what the scene encoder is given, not of any weight (each KPConv point has its own radius, so the
+# kernels mean the same under either layout): a model trained with one fine-tunes under another
+INPUT_ONLY = ("point_layout",)
 
 
 def save(tr, tag: str = "last") -> Path | None:
@@ -35,9 +38,9 @@ def save(tr, tag: str = "last") -> Path | None:
 
 
 def architecture_diff(saved, mcfg) -> list[str]:
-    """The model settings in which a saved model's config and a run's differ, the inference-only ones aside
-    (empty: the saved weights fit the run's model)."""
-    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY}
+    """The model settings in which a saved model's config and a run's differ, the inference- and input-only
+    ones aside (empty: the saved weights fit the run's model)."""
+    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + INPUT_ONLY}
     return _differing(saved.with_(**keep).to_json(), mcfg.to_json())
 
 
@@ -83,7 +86,8 @@ def resume(tr, tag: str = "last") -> bool:
 
 def init_weights(tr, path: Path) -> None:
     """Start from a trained model's weights (fine-tuning; a fresh optimizer). Its architecture must be the
-    run's: the same config apart from inference settings (INFERENCE_ONLY), which no weight depends on."""
+    run's: the same config apart from inference and input settings (INFERENCE_ONLY, INPUT_ONLY), which no weight
+    depends on."""
     from ..artifacts import sha256_file
     from ..nets.config import ModelConfig
     from ..nets.weights import checkpoint_paths, load_model, read_model_json
