@@ -61,8 +61,10 @@ def train_cmd(
                                        "changes it, no --backbone-weights), else random weights; it says which. "
                                        "none: random weights (training from scratch). default or a checkpoint: "
                                        "that model, whose architecture the run takes (--set model keys on top "
-                                       "must not change it). The shipped model was measured the faster start "
-                                       "into a new room, not into an orbit object (README, EXPERIMENTS.md)."),
+                                       "must not change it; its point_layout may differ). The shipped model "
+                                       "was measured the faster start into a new room, not into an orbit "
+                                       "object: there --set point_layout=adaptive, from random weights, was "
+                                       "far ahead (README, EXPERIMENTS.md)."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
     settings: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE",
                                                  help="Any training or model setting, for experiments (e.g. "
@@ -223,7 +225,7 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
     except (TypeError, ValueError):
         return None, None, None  # a bad --set: the run's own check below says what is wrong
     saved = ModelConfig.from_json(read_model_json(shipped))
-    diff = architecture_diff(saved, run_model)
+    diff = architecture_diff(saved, run_model, same_inputs=True)
     if "name" in diff:
         return None, None, scratch + f"the shipped default model is of the {saved.name} preset"
     if diff:

@@ -475,8 +475,8 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     """`train` with no --init-from (auto) starts from the shipped default model: the run records its sha256 and,
     one warm-up step later, its weights are the shipped ones to within the step's size (random weights are not);
     `--init-from none`, a --set that changes the architecture, or --backbone-weights give random weights and
-    say so (another point layout does not: no weight depends on it); a folder made with random weights resumes
-    under the auto default."""
+    say so (and so does another point layout, which `--init-from default` still fine-tunes: no weight depends
+    on it); a folder made with random weights resumes under the auto default."""
     import json
 
     from safetensors.torch import load_file
@@ -509,8 +509,10 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     assert init is None and drift > 0.05
     assert "random initialisation (--init-from auto): this run's model differs from the shipped default's " \
            "(attn_pairs)" in out
-    out, init, drift = run("layout", "--set", "point_layout=adaptive")  # an input setting: the weights still fit
-    assert "starting from the shipped default model" in out and init == digest and drift < 1e-3
+    out, init, drift = run("layout", "--set", "point_layout=adaptive")  # auto: only the shipped model's own inputs
+    assert init is None and drift > 0.05 and "differs from the shipped default's (point_layout)" in out
+    out, init, drift = run("layout_ft", "--set", "point_layout=adaptive", "--init-from", "default")
+    assert init == digest and drift < 1e-3  # named, it fine-tunes: no weight depends on the layout
     (tmp_path / "imagenet.safetensors").write_bytes(b"")  # not read: the message comes before the model is built
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "bb"), "--minutes", "0",
                                  "--backbone-weights", str(tmp_path / "imagenet.safetensors")])

@@ -12,7 +12,9 @@ from .config import TrainConfig, trajectory
 # still fine-tunes or resumes (its value is replaced by the run's)
 INFERENCE_ONLY = ("threshold", "image_width", "image_height", "fine_readout")
 # settings of what the scene encoder is given, not of any weight (each KPConv point has its own radius, so the
-# kernels mean the same under either layout): a model trained with one fine-tunes under another
+# kernels mean the same under either layout): ``--init-from CKPT`` fine-tunes a model trained with one under
+# another; ``--init-from auto`` does not (the shipped grid model fine-tuned under the adaptive layout was behind
+# the grid on a room, EXPERIMENTS.md)
 INPUT_ONLY = ("point_layout",)
 
 
@@ -37,10 +39,10 @@ def save(tr, tag: str = "last") -> Path | None:
                   "param_groups": groups}})
 
 
-def architecture_diff(saved, mcfg) -> list[str]:
-    """The model settings in which a saved model's config and a run's differ, the inference- and input-only
-    ones aside (empty: the saved weights fit the run's model)."""
-    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + INPUT_ONLY}
+def architecture_diff(saved, mcfg, same_inputs: bool = False) -> list[str]:
+    """The model settings in which a saved model's config and a run's differ, the inference-only ones aside and,
+    unless ``same_inputs``, the input-only ones (empty: the saved weights fit the run's model)."""
+    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + (() if same_inputs else INPUT_ONLY)}
     return _differing(saved.with_(**keep).to_json(), mcfg.to_json())
 
 
