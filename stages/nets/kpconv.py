@@ -44,7 +44,7 @@ class KPConv(nn.Module):
         """(M, K, H) kernel influence of each neighbour on each kernel point: geometry only (no weights), so one
         result serves every KPConv with the same points, neighbours and radius (one, or one per query (M,))."""
         with torch.no_grad():
-            per_query = torch.is_tensor(radius) and radius.ndim > 0
+            per_query = _per_query(radius)
             r = radius if per_query else float(radius)
             s_pts = torch.cat([s_pts_N3, s_pts_N3.new_full((1, 3), 1e6)], 0)  # (N+1, 3), shadow far away
             if not per_query:  # the same result as the division below, in the order earlier models ran it
@@ -85,13 +85,18 @@ class KPConv(nn.Module):
             feats, outs = _pad(feats_NC), []
             for a in range(0, q_pts_M3.shape[0], self.chunk):
                 inds = neighbors_MH[a:a + self.chunk]  # (m, H)
-                r = radius[a:a + self.chunk] if torch.is_tensor(radius) and radius.ndim > 0 else radius
+                r = radius[a:a + self.chunk] if _per_query(radius) else radius
                 w = influence[a:a + self.chunk] if influence is not None else \
                     self.influence(q_pts_M3[a:a + self.chunk], s_pts_N3, inds, r)  # (m, K, H)
                 outs.append(torch.bmm(w, feats[inds]).reshape(-1, K * Cin) @ W)  # (m, Cout)
             out = torch.cat(outs, 0) if outs else feats_NC.new_zeros((0, Cout))
         count = (neighbors_MH < N).sum(1, keepdim=True).clamp(min=1)  # (M, 1)
         return out / count
+
+
+def _per_query(radius) -> bool:
+    """A radius per query point (the adaptive layout) rather than one for all."""
+    return torch.is_tensor(radius) and radius.ndim > 0
 
 
 def _pad(feats_NC: torch.Tensor) -> torch.Tensor:

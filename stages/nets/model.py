@@ -109,10 +109,10 @@ class SceneInput:
         T = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
         p = self.pyramid
         d = dict(feats=T(self.features_NF), points=[T(x) for x in p.points], neighbors=[T(x) for x in p.neighbors],
-                 pools=[T(x) for x in p.pools], lengths=[x.tolist() for x in p.lengths], radii=list(p.radii),
-                 pool_radii=None)
-        if p.point_radii is not None:  # the adaptive layout: a radius per point
-            d["radii"], d["pool_radii"] = [T(x) for x in p.point_radii], [T(x) for x in p.pool_radii]
+                 pools=[T(x) for x in p.pools], lengths=[x.tolist() for x in p.lengths],
+                 # the adaptive layout: a radius per point; the grid: one per stage
+                 radii=list(p.radii) if p.point_radii is None else [T(x) for x in p.point_radii],
+                 pool_radii=None if p.pool_radii is None else [T(x) for x in p.pool_radii])
         if self.sample_ids is not None:
             d["sample_ids"] = T(self.sample_ids)
         if self.anchor_ids is not None:

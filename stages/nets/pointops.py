@@ -132,50 +132,56 @@ def build_pyramid(points_N3: np.ndarray, lengths_B: np.ndarray, num_stages: int,
     return Pyramid(pts, lens, neighbors, pools, voxels, radii)
 
 
-def octree_leaves(points_N3: np.ndarray, cap: float, levels: int = 14) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def octree_cells(points_N3: np.ndarray, levels: int = 14) -> tuple[float, np.ndarray, np.ndarray]:
+    """The octree of the cloud's bounding cube, every level at once: (the cube's edge, each point's cell at each
+    level (N, levels + 1) as a rank among that level's occupied cells, and that cell's point count (N, levels + 1)).
+
+    Level l's cells are the voxels of the uniform grid of size edge / 2^l (the same origin), so they nest."""
+    p = points_N3.astype(np.float64) - points_N3.min(0)
+    edge = float(np.max(p.max(0))) * (1 + 1e-6) or 1.0
+    cells, counts = [], []
+    for level in range(levels + 1):
+        _, inv, cnt = np.unique(_voxel_keys(p, edge / 2 ** level), return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        cells.append(inv)
+        counts.append(cnt[inv])
+    return edge, np.stack(cells, 1), np.stack(counts, 1)
+
+
+def octree_leaves(points_N3: np.ndarray, cap: float, levels: int = 14,
+                  cells: tuple[float, np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split the cloud's bounding cube into octants until each holds at most ``cap`` points (or ``levels``
     halvings are done): (barycentres (M, 3) float32, edge length of each leaf (M,), each point's leaf (N,)).
 
-    The voxels of level l are those of the uniform grid of size edge / 2^l (the same origin), so the leaves nest.
+    A point's leaf is its cell at the first level where that cell holds at most ``cap`` points (its parents all
+    held more, so were split). ``cells``: ``octree_cells(points_N3, levels)``, computed once for several caps.
     """
+    edge, cell, count = cells if cells is not None else octree_cells(points_N3, levels)
+    n, last = len(points_N3), cell.shape[1] - 1
+    small = count <= cap
+    small[:, last] = True
+    level = small.argmax(1)
+    keys, leaf_of, members = np.unique(level * (n + 1) + cell[np.arange(n), level], return_inverse=True,
+                                       return_counts=True)
+    leaf_of = leaf_of.reshape(-1)
     p = points_N3.astype(np.float64)
-    lo = p.min(0)
-    edge = float(np.max(p.max(0) - lo)) * (1 + 1e-6) or 1.0
-    leaf_of = np.empty(len(p), np.int64)
-    cents, sizes = [], []
-    todo, n_leaves = np.arange(len(p)), 0
-    for level in range(levels + 1):
-        if len(todo) == 0:
-            break
-        v = edge / 2 ** level
-        ijk = np.floor((p[todo] - lo) / v).astype(np.int64)
-        keys = (ijk[:, 0] * (2 ** level) + ijk[:, 1]) * (2 ** level) + ijk[:, 2]
-        _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
-        inv = inv.reshape(-1)
-        done = counts <= cap if level < levels else np.ones(len(counts), bool)
-        new_id = np.full(len(counts), -1, np.int64)
-        new_id[done] = n_leaves + np.arange(int(done.sum()))
-        here = done[inv]
-        members, groups = todo[here], new_id[inv[here]]
-        leaf_of[members] = groups
-        k = int(done.sum())
-        sums = np.stack([np.bincount(groups - n_leaves, weights=p[members, d], minlength=k) for d in range(3)], 1)
-        cents.append(sums / counts[done][:, None])
-        sizes.append(np.full(k, v))
-        n_leaves += k
-        todo = todo[~here]
-    return (np.concatenate(cents).astype(np.float32), np.concatenate(sizes).astype(np.float32), leaf_of)
+    sums = np.stack([np.bincount(leaf_of, weights=p[:, d], minlength=len(keys)) for d in range(3)], 1)
+    return ((sums / members[:, None]).astype(np.float32), (edge / 2.0 ** (keys // (n + 1))).astype(np.float32),
+            leaf_of)
 
 
-def leaves_for_count(points_N3: np.ndarray, target: int, iters: int = 20, tol: float = 0.01
+def leaves_for_count(points_N3: np.ndarray, target: int, iters: int = 20, tol: float = 0.01,
+                     cells: tuple[float, np.ndarray, np.ndarray] | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The octree leaves (octree_leaves) whose number is about ``target`` (within ``tol`` of it, or the nearest
-    of ``iters`` tries): bisection on the cap (log scale)."""
+    of ``iters`` tries): bisection on the cap (log scale), on one octree (``cells``, else built here)."""
+    cells = cells if cells is not None else octree_cells(points_N3)
     lo, hi = 0.0, float(np.log(max(len(points_N3), 2)))
     best = None
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        out = octree_leaves(points_N3, float(np.exp(mid)))
+        out = octree_leaves(points_N3, float(np.exp(mid)), cells=cells)
         if best is None or abs(len(out[0]) - target) < abs(len(best[0]) - target):
             best = out
         if abs(len(out[0]) - target) <= tol * target:
@@ -201,9 +207,9 @@ def build_adaptive_pyramid(points_N3: np.ndarray, num_stages: int, final_count: 
     """
     pts = [points_N3.astype(np.float32)]
     sizes: list[np.ndarray] = [None]  # filled below for stage 0
-    leaf_of_first = None
+    leaf_of_first, cells = None, octree_cells(points_N3)  # one octree: each stage is a cut through it
     for s in range(1, num_stages):
-        c, e, leaf_of = leaves_for_count(points_N3, final_count * ratio ** (num_stages - 1 - s))
+        c, e, leaf_of = leaves_for_count(points_N3, final_count * ratio ** (num_stages - 1 - s), cells=cells)
         pts.append(c)
         sizes.append(e)
         if s == 1:
