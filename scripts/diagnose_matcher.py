@@ -12,7 +12,11 @@ For each test view (evenly spaced, at most --views), with the ground-truth pose 
   of those in the exact cell and of those one cell off (can the fine window reach a neighbour's point?);
 - PnP on the network's matches at the model's theta_c with a few thresholds (network pixels x resize factor):
   median cm / deg and recall at 5 cm / 5 deg; with ``--topk K,...`` also PnP on each point's best cell, the K
-  most confident (instead of mutual nearest neighbours).
+  most confident (instead of mutual nearest neighbours);
+- oracle PnP (8 network px), which says what bounds the pose: the ground-truth projections of the visible points
+  (``oracle_gt``: the 3D points and the ground truth agree), the fine level at every ground-truth cell
+  (``oracle_gt_cells``: perfect coarse matching), and only the mutual-NN matches at theta = 0 that lie in the
+  exact cell or within one cell (``oracle_exact``, ``oracle_within1``: the outliers removed, the fine level kept).
 """
 from __future__ import annotations
 
@@ -88,9 +92,10 @@ def run() -> None:
             # fine level at ground-truth cells
             bi = torch.zeros(len(gt.i_ids), dtype=torch.long)
             gi, gj = torch.as_tensor(gt.i_ids), torch.as_tensor(gt.j_ids)
-            xy, var = net.locate(fine, pts[bi, gj], bi, gi, wcc, None if anchor is None else anchor[gj])
+            gxy, var = net.locate(fine, pts[bi, gj], bi, gi, wcc, None if anchor is None else anchor[gj])
+            gxy = gxy.numpy()
             centre = np.stack([gt.i_ids % wc, gt.i_ids // wc], 1) * 8 + 4
-            r["fine_err_px"] = float(np.median(np.linalg.norm(xy.numpy() - gt.xy, axis=1)))
+            r["fine_err_px"] = float(np.median(np.linalg.norm(gxy - gt.xy, axis=1)))
             r["centre_err_px"] = float(np.median(np.linalg.norm(centre - gt.xy, axis=1)))
             r["fine_var_px2"] = float(np.median(var.numpy().reshape(len(gt.i_ids), -1).mean(1)))
             # coarse level
@@ -136,6 +141,19 @@ def run() -> None:
                     res = solve(xy.numpy() * [sx, sy], q_np[jj.numpy()], v.camera, PnPConfig(max_error=px * max(sx, sy)))
                     pnp.setdefault(f"top{k}@{px:g}", []).append(
                         pose_errors(res.cam_from_world, v.cam_from_world) if res.success else (np.inf, np.inf))
+            # oracle PnP: which of the 3D points, the fine level or the outliers bounds the pose
+            b0, i0, j0, xy0 = located[0.0]
+            i0, j0 = i0.numpy(), j0.numpy()
+            t0 = true_cell[j0]
+            d0 = np.where(t0 >= 0, np.maximum(abs(i0 % wc - t0 % wc), abs(i0 // wc - t0 // wc)), 99)
+            oracle = {"oracle_gt": (gt.xy, gt.j_ids), "oracle_gt_cells": (gxy, gt.j_ids),
+                      "oracle_exact": (xy0.numpy()[d0 == 0], j0[d0 == 0]),
+                      "oracle_within1": (xy0.numpy()[d0 <= 1], j0[d0 <= 1])}
+            for name, (kxy, kj) in oracle.items():
+                res = solve(np.asarray(kxy) * [sx, sy], q_np[kj], v.camera, PnPConfig(max_error=8 * max(sx, sy)))
+                pnp.setdefault(name, []).append(
+                    pose_errors(res.cam_from_world, v.cam_from_world) if res.success else (np.inf, np.inf))
+            r["oracle_counts"] = {k: int(len(kj)) for k, (_, kj) in oracle.items()}
             rows.append(r)
             print(f"{v.name}: gt {r['num_gt']}, fine {r['fine_err_px']:.2f} px (centre {r['centre_err_px']:.2f}), "
                   f"var {r['fine_var_px2']:.1f}; MNN@0 {r['th0']['matches']} ({100 * r['th0']['exact']:.0f}% exact, "
