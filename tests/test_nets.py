@@ -547,25 +547,3 @@ def test_backbone_weights_from_a_local_file(tmp_path):
         create_backbone("convformer_s18", None)
     with pytest.raises(InputError, match="not found"):
         create_backbone("convformer_s18", tmp_path / "missing.safetensors")
-
-
-def test_the_coarse_anchor_token_starts_as_the_model_without_it_and_learns():
-    """coarse_anchor adds the anchor Gaussian's first-stage feature to each coarse scene token through a projection
-    that starts at zero: the same tokens as the model without it at first (every other module seeded as before), a
-    gradient that moves them, and a recorded setting."""
-    base = small(preset("cpu"))
-    cfg = base.with_(coarse_anchor=True)
-    sc = prepare_scene(random_gaussians(3000, 2, seed=3), cfg)
-    torch.manual_seed(0)
-    plain = make(base)
-    torch.manual_seed(0)
-    net = make(cfg)
-    Q0, F0, _ = plain.encode_scene(sc)
-    Q, F, _ = net.encode_scene(sc)
-    torch.testing.assert_close(F, F0)
-    torch.testing.assert_close(Q, Q0)
-    F.square().sum().backward()
-    assert net.coarse_anchor.weight.grad.abs().sum() > 0
-    assert ModelConfig.from_json(cfg.to_json()).coarse_anchor and "coarse_anchor" not in base.to_json()
-    with pytest.raises(ValueError, match="coarse_anchor"):
-        base.with_(coarse_anchor=True, anchor="centroid", fine_query="coarse")

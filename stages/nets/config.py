@@ -9,7 +9,7 @@ ATTN_BACKENDS = ("full", "linear", "mixed")  # stages.nets.attention.layer_backe
 # fields left out of a model's JSON at their defaults (the full model, the first design), so that its JSON and
 # the artifacts' recorded config are what they were before the field existed
 OMITTED_AT_DEFAULT = ("scene_encoder", "align", "fine_level", "attn_shared", "fine_readout", "scene_features",
-                      "point_layout", "coarse_anchor")
+                      "point_layout")
 
 
 @dataclass(frozen=True)
@@ -52,8 +52,6 @@ class ModelConfig:
     #                              (the real Gaussian nearest to it: what the image shows, for GT and PnP)
     fine_query: str = "coarse"   # fine heatmap query: coarse (the aligned coarse token) | anchor (+ the
     #                              anchor Gaussian's own first-stage KPConv feature)
-    coarse_anchor: bool = False  # the coarse scene token also carries the anchor Gaussian's own first-stage KPConv
-    #                              feature (a zero-initialised projection added to it), not only its neighbourhood's
     window_origin: str = "corner"  # fine window placement: corner (starts at the cell's corner) | centre
     dustbin: bool = False        # a learned "no match" row and column in both softmaxes of the dual-softmax
     pe_bands: int = 0            # Fourier bands of the 3D positional encoding (0: an MLP of xyz, the first design)
@@ -74,8 +72,6 @@ class ModelConfig:
                 raise ValueError(f"{k} {getattr(self, k)!r}: expected one of {', '.join(ok)}")
         if self.fine_query == "anchor" and self.anchor != "gaussian":
             raise ValueError("fine_query 'anchor' needs anchor 'gaussian'")
-        if self.coarse_anchor and (self.anchor != "gaussian" or self.scene_encoder != "kpconv"):
-            raise ValueError("coarse_anchor needs anchor 'gaussian' and the kpconv scene encoder")
         if self.image_width % 8 or self.image_height % 8:
             raise ValueError(f"image size {self.image_width}x{self.image_height} must be a multiple of 8")
         if self.coarse_dim % self.attn_heads or self.fine_dim % self.fine_heads:

@@ -185,11 +185,6 @@ class GSVisLoc(nn.Module):
             anchor_dim = cfg.kp_dims[0] if self.uses_anchor_features else 0
             self.fine = FineMatching(cfg.coarse_dim, cfg.fine_dim, cfg.window, cfg.fine_heads, cfg.window_origin,
                                      anchor_dim, cfg.fine_readout)
-        self.coarse_anchor: nn.Linear | None = None  # created last, so every other module's seeded init is as before
-        if cfg.coarse_anchor:  # zero at first: the model starts as the one without it (a start it can fine-tune)
-            self.coarse_anchor = nn.Linear(cfg.kp_dims[0], cfg.coarse_dim)
-            nn.init.zeros_(self.coarse_anchor.weight)
-            nn.init.zeros_(self.coarse_anchor.bias)
 
     @property
     def uses_anchor_features(self) -> bool:
@@ -226,10 +221,7 @@ class GSVisLoc(nn.Module):
         if "anchor_ids" not in t:
             raise ValueError("this SceneInput has no anchors: prepare it with the model's config")
         a = t["anchor_ids"]
-        tokens = self.scene_proj(f)
-        if self.coarse_anchor is not None:
-            tokens = tokens + self.coarse_anchor(f1[a])
-        return t["points"][0][a], tokens, (f1[a] if self.uses_anchor_features else None)
+        return t["points"][0][a], self.scene_proj(f), (f1[a] if self.uses_anchor_features else None)
 
     def align(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
               centre_3: torch.Tensor, extent: float, image_features=None):
