@@ -121,6 +121,9 @@ def test_the_recipe_gives_the_learning_rate_unless_one_is_given_fine_tuning_too(
     # the fine loss: the heatmap cross-entropy for the cpu recipe, LoFTR's (the paper's) for the paper preset
     assert TrainConfig.for_preset("cpu").fine_target == "ce" and TrainConfig.for_preset("paper").fine_target == "l2"
     assert TrainConfig.from_json({"lr": 1e-3}).fine_target == "l2"  # a run from before the setting existed
+    # the soft coarse target: sigma 2 px for the cpu recipe (EXPERIMENTS.md), the first 4 px otherwise
+    assert TrainConfig.for_preset("cpu").soft_sigma == 2.0 and TrainConfig.for_preset("paper").soft_sigma == 4.0
+    assert TrainConfig.for_preset("cpu", soft_sigma=4.0).soft_sigma == 4.0
 
 
 def test_augmentation_moves_image_and_targets_together():

@@ -9,13 +9,15 @@ MODES = ("single", "multi", "cross")
 
 # The training recipe of each preset (issue 13, EXPERIMENTS.md). ``cpu`` is the recipe chosen from the runs there, for
 # 2 CPU cores: batch 4 at the preset's 320 x 240, Adam 1e-3 (3e-4 learnt much less in 30 minutes) with warm-up and
-# cosine decay over the run's --minutes (or epochs), soft neighbour targets, the fine level trained by a cross-entropy
+# cosine decay over the run's --minutes (or epochs), soft neighbour targets of sigma 2 px (4 was behind on a room and
+# the orbit object at equal steps), the fine level trained by a cross-entropy
 # on its heatmap (F1: PnP ahead of LoFTR's loss on the same views; geometric augmentation and dustbin
 # negatives exist; neither was shown to pay within 30 minutes, dustbins measurably slowed learning:
 # EXPERIMENTS.md); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4):
 # batch 1, Adam 1e-4, constant, 100 epochs, colour jitter only, LoFTR's fine loss.
 RECIPES = {
-    "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0, fine_target="ce"),
+    "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0, fine_target="ce",
+                soft_sigma=2.0),
     "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0,
                   fine_target="l2"),
 }
@@ -59,7 +61,7 @@ class TrainConfig:
     #                              then a cue shared by both sides, not a constant of the scene to learn
     coarse_target: str = "soft"  # exact: -log S at the point's cell (the paper) | soft: cross-entropy with a
     #                              Gaussian target over the 3 x 3 cells around it (neighbours are not strangers)
-    soft_sigma: float = 4.0      # its standard deviation, network pixels (half a coarse cell)
+    soft_sigma: float = 4.0      # its standard deviation, network pixels (half a coarse cell; the cpu recipe's: 2)
     fine_target: str = "l2"      # l2: LoFTR's ||x - x_gt|| / sigma^2 on the expected position (the paper) | ce:
     #                              cross-entropy of the heatmap with the target's bilinear split over fine pixels
     fine_jitter: float = 0.0     # probability that a fine training window is a neighbour of the point's cell
