@@ -103,6 +103,9 @@ def run() -> None:
             true_cell[gt.j_ids] = gt.i_ids
             true_xy = np.full((len(q_np), 2), np.nan)  # each point's true position (nan: not visible)
             true_xy[gt.j_ids] = gt.xy
+            # cells between each match's cell and its point's true one (99: the point is not visible)
+            cells_off = lambda i, j: np.where(true_cell[j] >= 0, np.maximum(  # noqa: E731
+                abs(i % wc - true_cell[j] % wc), abs(i // wc - true_cell[j] // wc)), 99)
             located = {}  # threshold -> (b, i, j, xy): the matches and where the fine level puts them, once each
             for th in {0.0, th_model}:
                 b, i, j = mutual_nearest(conf, th)
@@ -110,8 +113,7 @@ def run() -> None:
             for name, th in (("th0", 0.0), ("model", th_model)):
                 b, i, j, mxy = located[th]
                 i, j = i.numpy(), j.numpy()
-                t = true_cell[j]
-                dist = np.where(t >= 0, np.maximum(abs(i % wc - t % wc), abs(i // wc - t // wc)), 99)
+                dist = cells_off(i, j)
                 c = conf[0, i, j].numpy()
                 # where the fine level puts each match, against the point's true position (what PnP sees)
                 err = np.linalg.norm(mxy.numpy() - true_xy[j], axis=1)  # nan for points not visible
@@ -142,10 +144,9 @@ def run() -> None:
                     pnp.setdefault(f"top{k}@{px:g}", []).append(
                         pose_errors(res.cam_from_world, v.cam_from_world) if res.success else (np.inf, np.inf))
             # oracle PnP: which of the 3D points, the fine level or the outliers bounds the pose
-            b0, i0, j0, xy0 = located[0.0]
+            _, i0, j0, xy0 = located[0.0]
             i0, j0 = i0.numpy(), j0.numpy()
-            t0 = true_cell[j0]
-            d0 = np.where(t0 >= 0, np.maximum(abs(i0 % wc - t0 % wc), abs(i0 // wc - t0 // wc)), 99)
+            d0 = cells_off(i0, j0)
             oracle = {"oracle_gt": (gt.xy, gt.j_ids), "oracle_gt_cells": (gxy, gt.j_ids),
                       "oracle_exact": (xy0.numpy()[d0 == 0], j0[d0 == 0]),
                       "oracle_within1": (xy0.numpy()[d0 <= 1], j0[d0 <= 1])}
