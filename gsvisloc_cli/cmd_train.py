@@ -50,8 +50,14 @@ def train_cmd(
                                             "every --resume of the folder. The run checkpoints and stops when "
                                             "it is spent (resume with a larger value to go on); the cosine "
                                             "schedule decays over it."),
+    steps: Optional[int] = typer.Option(None, help="The run's budget in training steps, over every --resume "
+                                        "(with --minutes too, whichever is spent first; the cosine schedule "
+                                        "decays over it): runs on machines of different speed take the same "
+                                        "steps, for experiments."),
     snapshot_minutes: Optional[float] = typer.Option(None, help="Keep the weights every this many training "
                                                      "minutes in RUN/snapshots/ (for a learning curve)."),
+    snapshot_steps: Optional[int] = typer.Option(None, min=1, help="Keep the weights every this many steps in "
+                                                 "RUN/snapshots/ (a learning curve at equal steps)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
     init_from: str = typer.Option("auto", "--init-from", metavar="auto|none|default|CKPT",
@@ -90,7 +96,7 @@ def train_cmd(
                                               output if resume else None)
     cfg = TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
                                  image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
-                                 schedule=schedule, augment=augment, minutes=minutes, **ablate,
+                                 schedule=schedule, augment=augment, minutes=minutes, steps=steps, **ablate,
                                  init_from=init_digest)
     cfg = cfg.with_(**train_set)
     model_config = None
@@ -128,7 +134,7 @@ def train_cmd(
                   "spent)") if not quiet else None
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    total = cfg.epochs * tr.steps_per_epoch
+    total = min(cfg.epochs * tr.steps_per_epoch, cfg.steps or cfg.epochs * tr.steps_per_epoch)
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeRemainingColumn(), console=err, disable=quiet or not err.is_terminal) as prog:
         task = prog.add_task("training", total=total, completed=tr.global_step)
@@ -137,7 +143,7 @@ def train_cmd(
             prog.update(task, completed=rec["step"],
                         description=f"epoch {rec['epoch']} loss {rec['loss']:.3f} (c {rec['loss_c']:.3f} f {rec['loss_f']:.3f})")
 
-        result = tr.fit(on_step=on_step, snapshot_minutes=snapshot_minutes)
+        result = tr.fit(on_step=on_step, snapshot_minutes=snapshot_minutes, snapshot_steps=snapshot_steps)
     result.update(run_dir=str(output), epoch=tr.epoch, global_step=tr.global_step, best_recall_5cm_5deg=tr.best,
                   world_size=world)
     import os

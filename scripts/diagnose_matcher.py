@@ -13,6 +13,8 @@ For each test view (evenly spaced, at most --views), with the ground-truth pose 
 - PnP on the network's matches at the model's theta_c with a few thresholds (network pixels x resize factor):
   median cm / deg and recall at 5 cm / 5 deg; with ``--topk K,...`` also PnP on each point's best cell, the K
   most confident (instead of mutual nearest neighbours);
+- the cosine similarity of each visible point to its exact cell, the best of the 8 around it and the best cell
+  further away, and how often the exact cell / a neighbour is the point's top cell (``cos``);
 - oracle PnP (8 network px), which says what bounds the pose: the ground-truth projections of the visible points
   (``oracle_gt``: the 3D points and the ground truth agree), the fine level at every ground-truth cell
   (``oracle_gt_cells``: perfect coarse matching), and only the mutual-NN matches at theta = 0 that lie in the
@@ -98,7 +100,27 @@ def run() -> None:
             r["fine_err_px"] = float(np.median(np.linalg.norm(gxy - gt.xy, axis=1)))
             r["centre_err_px"] = float(np.median(np.linalg.norm(centre - gt.xy, axis=1)))
             r["fine_var_px2"] = float(np.median(var.numpy().reshape(len(gt.i_ids), -1).mean(1)))
-            # coarse level
+            # coarse level: the cosine similarity of each visible point to its exact cell, to the best of its 8
+            # neighbours and to the best cell further away (the logits are these / temperature)
+            cos = (net.coarse.similarity(aimg, pts)[0] * net.coarse.temperature).numpy()  # (cells, points)
+            hc = H // 8
+            ce = cos[gt.i_ids, gt.j_ids]
+            gx, gy = gt.i_ids % wc, gt.i_ids // wc
+            near = np.zeros((len(gt.i_ids), cos.shape[0]), bool)  # the 3 x 3 around each true cell
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    nx, ny = gx + dx, gy + dy
+                    ok = (nx >= 0) & (nx < wc) & (ny >= 0) & (ny < hc)
+                    near[np.nonzero(ok)[0], (ny * wc + nx)[ok]] = True
+            col = cos[:, gt.j_ids].T  # (pairs, cells)
+            nb = np.where(near, col, -np.inf)
+            nb[np.arange(len(ce)), gt.i_ids] = -np.inf
+            far = np.where(near, -np.inf, col)
+            top = col.argmax(1)
+            r["cos"] = {"exact": float(np.median(ce)), "best_neighbour": float(np.median(nb.max(1))),
+                        "best_far": float(np.median(far.max(1))), "exact_is_top": float(np.mean(top == gt.i_ids)),
+                        "top_is_neighbour": float(np.mean(near[np.arange(len(ce)), top] & (top != gt.i_ids))),
+                        "exact_above_0.9": float(np.mean(ce > 0.9))}
             true_cell = np.full(len(q_np), -1)
             true_cell[gt.j_ids] = gt.i_ids
             true_xy = np.full((len(q_np), 2), np.nan)  # each point's true position (nan: not visible)
@@ -170,6 +192,7 @@ def run() -> None:
         for k in ("conf_exact", "conf_wrong", "err_exact_px", "err_off1_px"):
             vals = [r[name][k] for r in rows if r[name][k] is not None]
             summary[name][k] = float(np.median(vals)) if vals else None
+    summary["cos"] = {k: float(np.median([r["cos"][k] for r in rows])) for k in rows[0]["cos"]}
     summary["pnp"] = {}
     for px, e in pnp.items():
         t = np.array([x[0] for x in e]) * 100

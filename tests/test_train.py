@@ -108,6 +108,9 @@ def test_lr_schedule_warms_up_and_decays_over_steps_or_minutes():
     assert lr_factor(cfg, 100, 100, 0.0) == pytest.approx(0.05)
     timed = cfg.with_(minutes=10.0)  # the budget is the horizon when it comes first
     assert lr_factor(timed, 20, 1000, 300.0) == pytest.approx(0.05 + 0.95 * 0.5)
+    stepped = cfg.with_(steps=40)  # so is a step budget
+    assert lr_factor(stepped, 20, 1000, 0.0) == pytest.approx(0.05 + 0.95 * 0.5)
+    assert lr_factor(stepped, 40, 1000, 0.0) == pytest.approx(0.05)
     assert lr_factor(TrainConfig(schedule="constant", warmup_steps=0), 7, 10, 1e9) == 1.0
 
 
@@ -272,6 +275,29 @@ def test_resume_takes_the_same_next_step(tiny_synth, tmp_path):
                                 warmup_steps=0), [tiny_synth], tmp_path / "a", model_config=TINY.with_(attn_pairs=2))
     with pytest.raises(InputError, match=r"settings: model\.attn_pairs 1 \(now 2\);"):
         c.resume()
+
+
+def test_a_step_budget_stops_the_run_and_a_resume_extends_it(tiny_synth, tmp_path):
+    """steps=N stops after N steps over every invocation (snapshots every snapshot_steps); a resume with a larger
+    budget takes the steps still to go; the CLI refuses a budget below one."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from gsvisloc_cli.app import app
+
+    tr = make_trainer(tiny_synth, tmp_path / "run", epochs=50, steps=3)  # 4 steps an epoch at batch 1
+    out = tr.fit(snapshot_steps=2)
+    assert out["stopped"] == "step budget" and tr.global_step == 3 and (tr.epoch, tr.step_in_epoch) == (0, 3)
+    assert [p.name for p in sorted((tmp_path / "run" / "snapshots").glob("*.safetensors"))] == ["step000002.safetensors"]
+    assert json.loads((tmp_path / "run" / "last.json").read_text())["train"]["global_step"] == 3
+    more = make_trainer(tiny_synth, tmp_path / "run", epochs=50, steps=6)
+    assert more.resume() and more.fit()["stopped"] == "step budget" and more.global_step == 6
+    steps = [json.loads(line)["step"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+             if "loss" in line]
+    assert steps == [1, 2, 3, 4, 5, 6]  # no step repeated, validation once at the end of epoch 0
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "zero"), "--steps", "0"])
+    assert r.exit_code != 0 and "--steps 0 must be at least 1" in r.output
 
 
 def test_fit_runs_an_epoch_with_validation_and_checkpoints(tiny_synth, tmp_path):

@@ -71,6 +71,8 @@ class TrainConfig:
     final_lr: float = 0.05
     minutes: float | None = None  # the run's budget: wall minutes over every invocation, preparation and
     #                               validation included (the schedule's horizon when given)
+    steps: int | None = None     # the run's budget in optimizer steps over every invocation (the schedule's
+    #                              horizon when given): runs on machines of different speed take the same steps
     val_views: int = 10          # validation views per scene (evenly spaced among the test views)
     val_thresholds: tuple[float, ...] = (0.0, 0.1, 0.3)  # 0: every mutual nearest neighbour
     rel_tol: float = 0.05        # occlusion test: |z - rendered depth| <= max(rel_tol * depth, abs_tol)
@@ -105,6 +107,8 @@ class TrainConfig:
             raise InputError(f"amp {self.amp!r}: expected bf16 (or none)")
         if self.minutes is not None and self.minutes < 0:
             raise InputError(f"--minutes {self.minutes} must not be negative")
+        if self.steps is not None and self.steps < 1:
+            raise InputError(f"--steps {self.steps} must be at least 1")
 
     @classmethod
     def for_preset(cls, preset: str = "cpu", **overrides) -> "TrainConfig":
@@ -131,14 +135,14 @@ class TrainConfig:
 
 
 def trajectory(cfg: TrainConfig) -> dict:
-    """The settings that decide which steps a run takes (a resumed run may extend epochs or minutes, or change
+    """The settings that decide which steps a run takes (a resumed run may extend epochs, minutes or steps, or change
     validation).
 
     The model-side switches (scene_encoder, align, fine_level) are left to the comparison of the model configs,
     which sees the value they resolve to: ``--scene-encoder kpconv`` given or not is the same run.
     """
     d = cfg.to_json()
-    for k in ("epochs", "minutes", "val_views", "val_thresholds", "checkpoint_every", "scene_encoder", "align",
+    for k in ("epochs", "minutes", "steps", "val_views", "val_thresholds", "checkpoint_every", "scene_encoder", "align",
               "fine_level"):
         d.pop(k)
     return d

@@ -43,12 +43,14 @@ def init_distributed(device: str) -> tuple[int, int]:
 
 def lr_factor(cfg: TrainConfig, step: int, total_steps: int, seconds: float) -> float:
     """Multiplier of cfg.lr at ``step`` (0-based): linear warm-up over ``warmup_steps``, then constant or a
-    cosine from 1 to ``final_lr`` over the run: progress is the larger of the step's share of every epoch and,
-    with a ``minutes`` budget, the share of it spent."""
+    cosine from 1 to ``final_lr`` over the run: progress is the largest of the step's share of every epoch and,
+    with a ``steps`` or ``minutes`` budget, the share of it spent."""
     warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps > 0 else 1.0
     if cfg.schedule == "constant":
         return warm
     p = step / max(total_steps, 1)
+    if cfg.steps:
+        p = max(p, step / cfg.steps)
     if cfg.minutes:
         p = max(p, seconds / (60.0 * cfg.minutes))
     p = min(p, 1.0)
@@ -350,14 +352,17 @@ class Trainer:
             self._tb.flush()
 
     # ---------------------------------------------------------------- the loop
-    def fit(self, on_step: Callable[[dict], None] | None = None, snapshot_minutes: float | None = None) -> dict:
-        """Train until ``epochs`` are done or the run's ``minutes`` budget is spent (then checkpoint and
-        return; every call takes at least one step, so ``minutes=0`` takes exactly one). SIGINT or SIGTERM (Ctrl-C, ``kill``, a cluster's preemption) stop after the current step with
-        a checkpoint, so that ``--resume`` continues exactly; a second signal interrupts at once."""
+    def fit(self, on_step: Callable[[dict], None] | None = None, snapshot_minutes: float | None = None,
+            snapshot_steps: int | None = None) -> dict:
+        """Train until ``epochs`` are done or the run's ``minutes`` or ``steps`` budget is spent (then checkpoint
+        and return; every call takes at least one step, so ``minutes=0`` takes exactly one). Snapshots every
+        ``snapshot_minutes`` training minutes and every ``snapshot_steps`` steps. SIGINT or SIGTERM (Ctrl-C,
+        ``kill``, a cluster's preemption) stop after the current step with a checkpoint, so that ``--resume``
+        continues exactly; a second signal interrupts at once."""
         stop = _StopOnSignal()
         try:
             with stop:
-                return self._fit(on_step, stop, snapshot_minutes)
+                return self._fit(on_step, stop, snapshot_minutes, snapshot_steps)
         finally:
             if self._tb:
                 self._tb.flush()
@@ -386,7 +391,7 @@ class Trainer:
             out = bool(flag.item())
         return out
 
-    def _fit(self, on_step, stop, snapshot_minutes=None) -> dict:
+    def _fit(self, on_step, stop, snapshot_minutes=None, snapshot_steps=None) -> dict:
         t0 = time.monotonic()
         seconds0 = self.train_seconds + self.prep_seconds  # this invocation's preparation counts too
         self.prep_seconds = 0.0
@@ -413,6 +418,11 @@ class Trainer:
                 if self.train_seconds >= next_snapshot:
                     self.snapshot()
                     next_snapshot += 60 * snapshot_minutes
+                elif snapshot_steps and self.global_step % snapshot_steps == 0:
+                    self.snapshot()
+                if self.cfg.steps is not None and self.global_step >= self.cfg.steps:
+                    self.save()
+                    return {"stopped": "step budget", **last}
                 if self._out_of_time():
                     self.save()
                     return {"stopped": "time budget", **last}
