@@ -286,16 +286,20 @@ def test_a_step_budget_stops_the_run_and_a_resume_extends_it(tiny_synth, tmp_pat
 
     from gsvisloc_cli.app import app
 
-    tr = make_trainer(tiny_synth, tmp_path / "run", epochs=50, steps=3)  # 4 steps an epoch at batch 1
+    run = tmp_path / "run"
+    tr = make_trainer(tiny_synth, run, epochs=50, steps=3, batch_size=1)  # 4 steps an epoch
     out = tr.fit(snapshot_steps=2)
     assert out["stopped"] == "step budget" and tr.global_step == 3 and (tr.epoch, tr.step_in_epoch) == (0, 3)
-    assert [p.name for p in sorted((tmp_path / "run" / "snapshots").glob("*.safetensors"))] == ["step000002.safetensors"]
-    assert json.loads((tmp_path / "run" / "last.json").read_text())["train"]["global_step"] == 3
-    more = make_trainer(tiny_synth, tmp_path / "run", epochs=50, steps=6)
-    assert more.resume() and more.fit()["stopped"] == "step budget" and more.global_step == 6
-    steps = [json.loads(line)["step"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
-             if "loss" in line]
-    assert steps == [1, 2, 3, 4, 5, 6]  # no step repeated, validation once at the end of epoch 0
+    assert [p.name for p in sorted((run / "snapshots").glob("*.safetensors"))] == ["step000002.safetensors"]
+    assert json.loads((run / "last.json").read_text())["train"]["global_step"] == 3
+    again = make_trainer(tiny_synth, run, epochs=50, steps=3, batch_size=1)
+    assert again.resume() and again.fit()["stopped"] == "step budget" and again.global_step == 3  # spent: no step
+    more = make_trainer(tiny_synth, run, epochs=50, steps=8, batch_size=1)  # ends with epoch 1
+    out = more.resume() and more.fit()
+    assert out["stopped"] == "step budget" and more.global_step == 8 and "val" in out
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines if "loss" in r] == list(range(1, 9))  # no step repeated, none past the budget
+    assert [r["step"] for r in lines if "val" in r] == [4, 8]  # each epoch validated, the last one too
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "zero"), "--steps", "0"])
     assert r.exit_code != 0 and "--steps 0 must be at least 1" in r.output
 

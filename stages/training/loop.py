@@ -355,7 +355,8 @@ class Trainer:
     def fit(self, on_step: Callable[[dict], None] | None = None, snapshot_minutes: float | None = None,
             snapshot_steps: int | None = None) -> dict:
         """Train until ``epochs`` are done or the run's ``minutes`` or ``steps`` budget is spent (then checkpoint
-        and return; every call takes at least one step, so ``minutes=0`` takes exactly one). Snapshots every
+        and return; every call takes at least one step, so ``minutes=0`` takes exactly one, unless the step budget
+        is spent already; a step budget that ends an epoch still validates it). Snapshots every
         ``snapshot_minutes`` training minutes and every ``snapshot_steps`` steps. SIGINT or SIGTERM (Ctrl-C,
         ``kill``, a cluster's preemption) stop after the current step with a checkpoint, so that ``--resume``
         continues exactly; a second signal interrupts at once."""
@@ -376,6 +377,10 @@ class Trainer:
         flag = torch.tensor([0.0 if stop.signum is None else 1.0], device=self.device)
         dist.all_reduce(flag, op=dist.ReduceOp.MAX)  # every rank stops at the same step
         return bool(flag.item())
+
+    def _steps_spent(self) -> bool:
+        """Whether the run's step budget is spent (the step count is the same on every rank)."""
+        return self.cfg.steps is not None and self.global_step >= self.cfg.steps
 
     def _out_of_time(self, extra_seconds: float = 0.0) -> bool:
         """Whether the run's budget is spent (or would be after ``extra_seconds`` more); the same on every rank."""
@@ -400,6 +405,8 @@ class Trainer:
         next_snapshot = (math.floor(seconds0 / (60 * snapshot_minutes)) + 1) * 60 * snapshot_minutes \
             if snapshot_minutes else math.inf
         val_seconds = 0.0
+        if self._steps_spent():
+            return {"stopped": "step budget"}
         while self.epoch < self.cfg.epochs:
             while self.step_in_epoch < self.steps_per_epoch:
                 ts = time.monotonic()
@@ -420,8 +427,8 @@ class Trainer:
                     next_snapshot += 60 * snapshot_minutes
                 elif snapshot_steps and self.global_step % snapshot_steps == 0:
                     self.snapshot()
-                if self.cfg.steps is not None and self.global_step >= self.cfg.steps:
-                    self.save()
+                if self._steps_spent() and self.step_in_epoch < self.steps_per_epoch:
+                    self.save()  # (at the end of an epoch, its validation first)
                     return {"stopped": "step budget", **last}
                 if self._out_of_time():
                     self.save()
@@ -454,6 +461,8 @@ class Trainer:
                 self.save("best")
             self.save()
             last = {"val": val} if val is not None else last
+            if self._steps_spent():
+                return {"stopped": "step budget", **last}
         return {"stopped": "done", **last}
 
 
