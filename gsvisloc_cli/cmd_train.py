@@ -106,11 +106,12 @@ def train_cmd(
         from stages.nets.weights import read_model_json
 
         # fine-tuning keeps the architecture of the model it starts from (the preset's may have changed since),
-        # with the preset's theta_c (a fine-tuned model's confidences are those of a short run) and fine read-out
+        # with the preset's theta_c (a fine-tuned model's confidences are those of a short run), fine read-out
+        # and score temperature
         base = model_preset(preset)
         if init_path is not None:
-            base = ModelConfig.from_json(read_model_json(init_path)).with_(threshold=base.threshold,
-                                                                            fine_readout=base.fine_readout)
+            base = ModelConfig.from_json(read_model_json(init_path)).with_(
+                threshold=base.threshold, fine_readout=base.fine_readout, temperature=base.temperature)
         try:
             model_config = base.with_(**model_set)
         except (TypeError, ValueError) as e:

@@ -44,6 +44,8 @@ def run() -> None:
     p.add_argument("--readout", choices=("mean", "peak"), default=None,
                    help="fine read-out (default: the model's fine_readout): the heatmap's expectation, or the "
                         "expectation over the 3 x 3 around its peak")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="the coarse similarity's temperature (default: the model's; another one is inference-only)")
     p.add_argument("--json", type=Path)
     a = p.parse_args()
 
@@ -64,6 +66,8 @@ def run() -> None:
     net.eval()
     if net.fine is not None and a.readout:
         net.fine.readout = a.readout
+    if a.temperature is not None:
+        net.coarse.temperature = a.temperature
     cfg = net.cfg
     th_model = cfg.threshold if a.threshold is None else a.threshold
     W, H = cfg.image_width, cfg.image_height

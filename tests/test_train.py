@@ -546,6 +546,9 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     assert init is None and drift > 0.05 and "differs from the shipped default's (point_layout)" in out
     out, init, drift = run("layout_ft", "--set", "point_layout=adaptive", "--init-from", "default")
     assert init == digest and drift < 1e-3  # named, it fine-tunes: no weight depends on the layout
+    out, init, drift = run("temp", "--set", "temperature=0.05")  # no weight depends on the score's scale either
+    assert init == digest and drift < 1e-3 and "starting from the shipped default model" in out
+    assert json.loads((tmp_path / "temp" / "last.json").read_text())["model"]["temperature"] == 0.05
     (tmp_path / "imagenet.safetensors").write_bytes(b"")  # not read: the message comes before the model is built
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "bb"), "--minutes", "0",
                                  "--backbone-weights", str(tmp_path / "imagenet.safetensors")])

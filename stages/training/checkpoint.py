@@ -16,6 +16,9 @@ INFERENCE_ONLY = ("threshold", "image_width", "image_height", "fine_readout")
 # another; ``--init-from auto`` does not (the shipped grid model fine-tuned under the adaptive layout was behind
 # the grid on a room, EXPERIMENTS.md)
 INPUT_ONLY = ("point_layout",)
+# settings of how the coarse scores are scaled, not of any weight: a run fine-tunes from a model trained under
+# another value (``--init-from auto`` included) and takes its own
+SCORE_ONLY = ("temperature",)
 
 
 def save(tr, tag: str = "last") -> Path | None:
@@ -40,9 +43,9 @@ def save(tr, tag: str = "last") -> Path | None:
 
 
 def architecture_diff(saved, mcfg, same_inputs: bool = False) -> list[str]:
-    """The model settings in which a saved model's config and a run's differ, the inference-only ones aside and,
-    unless ``same_inputs``, the input-only ones (empty: the saved weights fit the run's model)."""
-    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + (() if same_inputs else INPUT_ONLY)}
+    """The model settings in which a saved model's config and a run's differ, the inference-only and score-only
+    ones aside and, unless ``same_inputs``, the input-only ones (empty: the saved weights fit the run's model)."""
+    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + SCORE_ONLY + (() if same_inputs else INPUT_ONLY)}
     return _differing(saved.with_(**keep).to_json(), mcfg.to_json())
 
 
@@ -88,8 +91,8 @@ def resume(tr, tag: str = "last") -> bool:
 
 def init_weights(tr, path: Path) -> None:
     """Start from a trained model's weights (fine-tuning; a fresh optimizer). Its architecture must be the
-    run's: the same config apart from inference and input settings (INFERENCE_ONLY, INPUT_ONLY), which no weight
-    depends on."""
+    run's: the same config apart from inference, score and input settings (INFERENCE_ONLY, SCORE_ONLY,
+    INPUT_ONLY), which no weight depends on."""
     from ..artifacts import sha256_file
     from ..nets.config import ModelConfig
     from ..nets.weights import checkpoint_paths, load_model, read_model_json
