@@ -217,6 +217,35 @@ def test_training_reuses_the_scene_geometry_with_the_same_outputs_and_gradients(
             torch.testing.assert_close(got[1][n], want[1][n], msg=n)
     assert net._geo[0]() is sc1
 
+
+def test_a_frozen_first_stage_is_computed_once_per_scene_input_with_the_same_outputs_and_later_gradients():
+    """With stage 0's weights frozen (training's freeze_scene_stage0) its output is cached with the scene input:
+    the encoder's outputs and the later stages' gradients equal an unfrozen pass's; stage 0 gets none."""
+    cfg = small(preset("cpu"))
+    sc = prepare_scene(random_gaussians(3000, 2, seed=4), cfg)
+
+    def run(net):
+        net.zero_grad()
+        Q, F, A = net.encode_scene(sc)
+        (F.square().mean() + A.square().mean()).backward()
+        return F.detach().clone(), {n: p.grad for n, p in net.scene_encoder.named_parameters()}
+
+    want = run(make(cfg).train())
+    net = make(cfg).train()
+    net.scene_encoder.s1.requires_grad_(False)
+    for k in range(2):
+        got = run(net)
+        assert "stage0" in net._geo[2]
+        torch.testing.assert_close(got[0], want[0])
+        for n, g in want[1].items():
+            if n.startswith("s1."):
+                assert got[1][n] is None, n
+            else:
+                torch.testing.assert_close(got[1][n], g, msg=n)
+    net._geo[2]["stage0"] = net._geo[2]["stage0"] * 0  # a later step must read the cache: spoiled, it changes
+    assert not torch.allclose(run(net)[0], want[0])
+
+
 def test_dual_softmax_and_mnn_hand_made():
     sim = torch.log(torch.tensor([[[4.0, 1.0, 1.0], [1.0, 1.0, 1.0], [1.0, 1.0, 8.0]]]))
     conf = dual_softmax(sim)

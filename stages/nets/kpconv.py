@@ -200,11 +200,17 @@ class KPFCNNEncoder(nn.Module):
             return None if c is None else c[key]
 
         i0 = infl(("nb", 0), self.s1[0].conv, p[0], p[0], nb[0], r[0])
-        if c is not None and "input" not in c:  # the input features are constant: so is the first gathered input
-            with torch.no_grad():
-                c["input"] = self.s1[0].conv.gather(feats_NC, nb[0], i0)
-        x = self.s1[0](p[0], p[0], nb[0], feats_NC, r[0], ln[0], gathered=None if c is None else c["input"])
-        x = x1 = self.s1[1](p[0], p[0], nb[0], x, r[0], ln[0], ln[0], influence=i0)  # (N0, c1)
+        frozen = c is not None and not any(w.requires_grad for w in self.s1.parameters())
+        if frozen and "stage0" in c:  # stage 0's weights cannot change: neither can its output on this input
+            x = x1 = c["stage0"]
+        else:
+            if c is not None and "input" not in c:  # the input features are constant: so is the first gathered input
+                with torch.no_grad():
+                    c["input"] = self.s1[0].conv.gather(feats_NC, nb[0], i0)
+            x = self.s1[0](p[0], p[0], nb[0], feats_NC, r[0], ln[0], gathered=None if c is None else c["input"])
+            x = x1 = self.s1[1](p[0], p[0], nb[0], x, r[0], ln[0], ln[0], influence=i0)  # (N0, c1)
+            if frozen:
+                c["stage0"] = x1.detach()
         for s, blocks in ((1, self.s2), (2, self.s3)):
             ip = infl(("pool", s), blocks[0].conv, p[s], p[s - 1], pl[s - 1], pr[s - 1])
             x = blocks[0](p[s], p[s - 1], pl[s - 1], x, pr[s - 1], ln[s], ln[s - 1], influence=ip)  # pool to s

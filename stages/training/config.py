@@ -43,6 +43,8 @@ class TrainConfig:
     image_height: int | None = None
     fine: bool = True            # the paper trains multi/cross without the fine level
     freeze_image_encoder: bool = False  # ablation: the ConvFormer backbone is not fine-tuned
+    freeze_scene_stage0: bool = False  # the KPConv encoder's first stage (on every input Gaussian) is not trained:
+    #                                    no backward through it, and its output is computed once per scene input
     scene_encoder: str | None = None    # ablation "linear"; None: the model config's (kpconv)
     align: bool | None = None           # ablation False; None: the model config's (True)
     fine_level: bool | None = None      # ablation False (coarse only, no fine heads); None: the model config's

@@ -108,6 +108,10 @@ class Trainer:
                 dist.broadcast(p, 0)
         if cfg.freeze_image_encoder:
             self.model.image_encoder.backbone.requires_grad_(False)
+        if cfg.freeze_scene_stage0:
+            if mcfg.scene_encoder != "kpconv":
+                raise InputError("freeze_scene_stage0 needs the KPConv scene encoder")
+            self.model.scene_encoder.s1.requires_grad_(False)
         self.opt = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad], lr=cfg.lr)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         self.best = -1.0
