@@ -277,6 +277,19 @@ def test_resume_takes_the_same_next_step(tiny_synth, tmp_path):
         c.resume()
 
 
+def test_freezing_the_scene_encoders_first_stage_leaves_its_weights_and_warns_without_a_start(tiny_synth, tmp_path):
+    with pytest.warns(UserWarning, match="keeps its random weights"):
+        tr = Trainer(TrainConfig(epochs=1, batch_size=2, freeze_scene_stage0=True), [tiny_synth], tmp_path / "r",
+                     model_config=TINY)
+    s1 = {k: v.clone() for k, v in tr.model.scene_encoder.s1.state_dict().items()}
+    s2 = {k: v.clone() for k, v in tr.model.scene_encoder.s2.state_dict().items()}
+    tr.train_step(0, 0)
+    tr.train_step(0, 1)
+    for k, v in tr.model.scene_encoder.s1.state_dict().items():
+        torch.testing.assert_close(v, s1[k], msg=k)
+    assert any(not torch.equal(v, s2[k]) for k, v in tr.model.scene_encoder.s2.state_dict().items())
+
+
 def test_a_step_budget_stops_the_run_and_a_resume_extends_it(tiny_synth, tmp_path):
     """steps=N stops after N steps over every invocation (snapshots every snapshot_steps); a resume with a larger
     budget takes the steps still to go; the CLI refuses a budget below one."""

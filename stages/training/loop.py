@@ -112,6 +112,10 @@ class Trainer:
             if mcfg.scene_encoder != "kpconv":
                 raise InputError("freeze_scene_stage0 needs the KPConv scene encoder")
             self.model.scene_encoder.s1.requires_grad_(False)
+            if init_from is None:
+                import warnings
+
+                warnings.warn("freeze_scene_stage0 without --init-from: the first stage keeps its random weights")
         self.opt = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad], lr=cfg.lr)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         self.best = -1.0
