@@ -278,7 +278,8 @@ def test_resume_takes_the_same_next_step(tiny_synth, tmp_path):
 
 
 def test_freezing_the_scene_encoders_first_stage_leaves_its_weights_and_warns_without_a_start(tiny_synth, tmp_path):
-    with pytest.warns(UserWarning, match="keeps its random weights"):
+    with warnings.catch_warnings(), pytest.warns(UserWarning, match="keeps its random weights"):
+        warnings.filterwarnings("ignore", message=".*no backbone weights given")  # the test model's own
         tr = Trainer(TrainConfig(epochs=1, batch_size=2, freeze_scene_stage0=True), [tiny_synth], tmp_path / "r",
                      model_config=TINY)
     s1 = {k: v.clone() for k, v in tr.model.scene_encoder.s1.state_dict().items()}
