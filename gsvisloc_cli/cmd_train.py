@@ -135,7 +135,7 @@ def train_cmd(
                   "spent)") if not quiet else None
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    total = min(cfg.epochs * tr.steps_per_epoch, cfg.steps or cfg.epochs * tr.steps_per_epoch)
+    total = cfg.epochs * tr.steps_per_epoch if cfg.steps is None else min(cfg.epochs * tr.steps_per_epoch, cfg.steps)
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeRemainingColumn(), console=err, disable=quiet or not err.is_terminal) as prog:
         task = prog.add_task("training", total=total, completed=tr.global_step)

@@ -104,18 +104,18 @@ def run() -> None:
             r["fine_err_px"] = float(np.median(np.linalg.norm(gxy - gt.xy, axis=1)))
             r["centre_err_px"] = float(np.median(np.linalg.norm(centre - gt.xy, axis=1)))
             r["fine_var_px2"] = float(np.median(var.numpy().reshape(len(gt.i_ids), -1).mean(1)))
+            true_cell = np.full(len(q_np), -1)
+            true_cell[gt.j_ids] = gt.i_ids
+            true_xy = np.full((len(q_np), 2), np.nan)  # each point's true position (nan: not visible)
+            true_xy[gt.j_ids] = gt.xy
+            # cells between each match's cell and its point's true one (99: the point is not visible)
+            cells_off = lambda i, j: np.where(true_cell[j] >= 0, np.maximum(  # noqa: E731
+                abs(i % wc - true_cell[j] % wc), abs(i // wc - true_cell[j] // wc)), 99)
             # coarse level: the cosine similarity of each visible point to its exact cell, to the best of its 8
             # neighbours and to the best cell further away (the logits are these / temperature)
             cos = (net.coarse.similarity(aimg, pts)[0] * net.coarse.temperature).numpy()  # (cells, points)
-            hc = H // 8
             ce = cos[gt.i_ids, gt.j_ids]
-            gx, gy = gt.i_ids % wc, gt.i_ids // wc
-            near = np.zeros((len(gt.i_ids), cos.shape[0]), bool)  # the 3 x 3 around each true cell
-            for dy in (-1, 0, 1):
-                for dx in (-1, 0, 1):
-                    nx, ny = gx + dx, gy + dy
-                    ok = (nx >= 0) & (nx < wc) & (ny >= 0) & (ny < hc)
-                    near[np.nonzero(ok)[0], (ny * wc + nx)[ok]] = True
+            near = cells_off(np.arange(cos.shape[0])[None, :], gt.j_ids[:, None]) <= 1  # (pairs, cells): the 3 x 3
             col = cos[:, gt.j_ids].T  # (pairs, cells)
             nb = np.where(near, col, -np.inf)
             nb[np.arange(len(ce)), gt.i_ids] = -np.inf
@@ -125,13 +125,6 @@ def run() -> None:
                         "best_far": float(np.median(far.max(1))), "exact_is_top": float(np.mean(top == gt.i_ids)),
                         "top_is_neighbour": float(np.mean(near[np.arange(len(ce)), top] & (top != gt.i_ids))),
                         "exact_above_0.9": float(np.mean(ce > 0.9))}
-            true_cell = np.full(len(q_np), -1)
-            true_cell[gt.j_ids] = gt.i_ids
-            true_xy = np.full((len(q_np), 2), np.nan)  # each point's true position (nan: not visible)
-            true_xy[gt.j_ids] = gt.xy
-            # cells between each match's cell and its point's true one (99: the point is not visible)
-            cells_off = lambda i, j: np.where(true_cell[j] >= 0, np.maximum(  # noqa: E731
-                abs(i % wc - true_cell[j] % wc), abs(i // wc - true_cell[j] // wc)), 99)
             located = {}  # threshold -> (b, i, j, xy): the matches and where the fine level puts them, once each
             for th in {0.0, th_model}:
                 b, i, j = mutual_nearest(conf, th)
