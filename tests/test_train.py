@@ -121,6 +121,20 @@ def test_the_recipe_gives_the_learning_rate_unless_one_is_given_fine_tuning_too(
     assert TrainConfig.for_preset("cpu", init_from="ab" * 32).lr == 1e-3
     assert TrainConfig.for_preset("cpu", init_from="ab" * 32, lr=2e-3).lr == 2e-3
     assert TrainConfig.for_preset("paper", init_from="ab" * 32).lr == 1e-4
+    # the first KPConv stage: frozen when the cpu recipe fine-tunes, never by the paper's recipe nor in a run from
+    # before the setting existed; the resolved value is what a resume compares
+    from stages.training.config import trajectory
+
+    assert TrainConfig.for_preset("cpu", init_from="ab" * 32).stage0_frozen()
+    assert not TrainConfig.for_preset("cpu").stage0_frozen()
+    assert not TrainConfig.for_preset("cpu", init_from="ab" * 32, scene_encoder="linear").stage0_frozen()
+    assert not TrainConfig.for_preset("paper", init_from="ab" * 32).stage0_frozen()
+    old = TrainConfig.for_preset("cpu", init_from="ab" * 32).to_json()
+    del old["freeze_scene_stage0"]
+    assert not TrainConfig.from_json(old).stage0_frozen()
+    auto = TrainConfig.for_preset("cpu", init_from="ab" * 32)
+    assert trajectory(auto) == trajectory(auto.with_(freeze_scene_stage0=True))
+    assert trajectory(auto) != trajectory(auto.with_(freeze_scene_stage0=False))
     # the fine loss: the heatmap cross-entropy for the cpu recipe, LoFTR's (the paper's) for the paper preset
     assert TrainConfig.for_preset("cpu").fine_target == "ce" and TrainConfig.for_preset("paper").fine_target == "l2"
     assert TrainConfig.from_json({"lr": 1e-3}).fine_target == "l2"  # a run from before the setting existed
@@ -450,6 +464,17 @@ def test_init_from_starts_at_the_checkpoints_weights(tiny_synth, tmp_path):
         torch.testing.assert_close(va, vb, rtol=0, atol=0, msg=k)
     assert any(not torch.equal(va, vf) for va, vf in zip(a.model.state_dict().values(), fresh.model.state_dict().values()))
     assert b.opt.state_dict()["state"] == {}  # a fresh optimizer
+    # by default (auto) fine-tuning freezes the KPConv encoder's first stage, out of the optimizer too; training
+    # from random weights does not, nor a run that asks it not to
+    assert not any(p.requires_grad for p in b.model.scene_encoder.s1.parameters())
+    assert all(p.requires_grad for p in fresh.model.scene_encoder.s1.parameters())
+    optimised = {id(p) for g in b.opt.param_groups for p in g["params"]}
+    assert optimised and not optimised & {id(p) for p in b.model.scene_encoder.s1.parameters()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trained = Trainer(TrainConfig(epochs=1, init_from=digest, freeze_scene_stage0=False), [tiny_synth],
+                          tmp_path / "f", model_config=TINY, init_from=ckpt)
+    assert all(p.requires_grad for p in trained.model.scene_encoder.s1.parameters())
     with pytest.raises(InputError, match="another checkpoint"):  # the config must name this checkpoint
         Trainer(TrainConfig(epochs=1, init_from="0" * 64), [tiny_synth], tmp_path / "d", model_config=TINY,
                 init_from=ckpt)

@@ -19,8 +19,10 @@ RECIPES = {
     "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0, fine_target="ce",
                 soft_sigma=2.0),
     "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0,
-                  fine_target="l2"),
+                  fine_target="l2", freeze_scene_stage0=False),
 }
+# The cpu recipe's first KPConv stage is frozen when a run fine-tunes (freeze_scene_stage0 None, auto): level with
+# training it at equal steps and 0.79x the time per step (room104, EXPERIMENTS.md); from random weights it trains.
 # A run that starts from trained weights (``--init-from``) takes the recipe's rate too: fine-tuning a model of the
 # current design at 1e-3 was ahead of 3e-4 (room101, EXPERIMENTS.md; 3e-4 was better only for the model of the
 # first design shipped before)
@@ -29,7 +31,7 @@ RECIPES = {
 # run's trajectory and a resumed old run stay what they were).
 LEGACY = dict(schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
               negatives=0.0, minutes=None, frame_aug=0.0, amp=None, fine_target="l2",
-              fine_jitter=0.0)
+              fine_jitter=0.0, freeze_scene_stage0=False)
 
 
 @dataclass(frozen=True)
@@ -43,8 +45,10 @@ class TrainConfig:
     image_height: int | None = None
     fine: bool = True            # the paper trains multi/cross without the fine level
     freeze_image_encoder: bool = False  # ablation: the ConvFormer backbone is not fine-tuned
-    freeze_scene_stage0: bool = False  # the KPConv encoder's first stage (on every input Gaussian) is not trained:
-    #                                    no backward through it, and its output is computed once per scene input
+    freeze_scene_stage0: bool | None = None  # the KPConv encoder's first stage (on every input Gaussian) is not
+    #                                    trained: no backward through it, and its output is computed once per scene
+    #                                    input. None (auto): frozen when the run starts from trained weights
+    #                                    (init_from), trained from random ones; see stage0_frozen()
     scene_encoder: str | None = None    # ablation "linear"; None: the model config's (kpconv)
     align: bool | None = None           # ablation False; None: the model config's (True)
     fine_level: bool | None = None      # ablation False (coarse only, no fine heads); None: the model config's
@@ -120,6 +124,13 @@ class TrainConfig:
         given = {k: v for k, v in overrides.items() if v is not None}
         return cls(preset=preset, **{**RECIPES[preset], **given})
 
+    def stage0_frozen(self) -> bool:
+        """Whether the KPConv encoder's first stage is frozen: the setting, or when auto (None) whether the run
+        starts from trained weights (and has that encoder)."""
+        if self.freeze_scene_stage0 is None:
+            return self.init_from is not None and self.scene_encoder in (None, "kpconv")
+        return bool(self.freeze_scene_stage0)
+
     def to_json(self) -> dict:
         return asdict(self)
 
@@ -144,6 +155,7 @@ def trajectory(cfg: TrainConfig) -> dict:
     which sees the value they resolve to: ``--scene-encoder kpconv`` given or not is the same run.
     """
     d = cfg.to_json()
+    d["freeze_scene_stage0"] = cfg.stage0_frozen()  # auto or given, the same steps
     for k in ("epochs", "minutes", "steps", "val_views", "val_thresholds", "checkpoint_every", "scene_encoder", "align",
               "fine_level"):
         d.pop(k)

@@ -108,7 +108,7 @@ class Trainer:
                 dist.broadcast(p, 0)
         if cfg.freeze_image_encoder:
             self.model.image_encoder.backbone.requires_grad_(False)
-        if cfg.freeze_scene_stage0:
+        if cfg.stage0_frozen():
             if mcfg.scene_encoder != "kpconv":
                 raise InputError("freeze_scene_stage0 needs the KPConv scene encoder")
             self.model.scene_encoder.s1.requires_grad_(False)
