@@ -65,7 +65,10 @@ def train_cmd(
                                        "default): the shipped default model (fine-tuning) when the run's model "
                                        "has its architecture (the cpu preset, no --set or ablation switch that "
                                        "changes it, no --backbone-weights), else random weights; it says which. "
-                                       "none: random weights (training from scratch). default or a checkpoint: "
+                                       "none: random weights (training from scratch). A run from trained "
+                                       "weights does not train the KPConv encoder's first stage (level per "
+                                       "step, 0.79x the time; --set freeze_scene_stage0=false trains it). "
+                                       "default or a checkpoint: "
                                        "that model, whose architecture the run takes (--set model keys on top "
                                        "must not change it; its point_layout may differ). The shipped model "
                                        "was measured the faster start into a new room, not into an orbit "
@@ -80,6 +83,7 @@ def train_cmd(
     device: str = DeviceOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
     """Train GSVisLoc; resumable, with validation (median error and recall at 5 cm / 5 deg) each epoch."""
+    import json
     import warnings
 
     from stages.devices import resolve_device
@@ -98,24 +102,12 @@ def train_cmd(
                                  image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
                                  schedule=schedule, augment=augment, minutes=minutes, steps=steps, **ablate,
                                  init_from=init_digest)
+    if resume and "freeze_scene_stage0" not in train_set and (output / "last.json").is_file():
+        # a folder made before the setting's auto default (or without it) resumes with what it recorded
+        recorded = json.loads((output / "last.json").read_text())["train"]["config"]
+        train_set["freeze_scene_stage0"] = recorded.get("freeze_scene_stage0", False)
     cfg = cfg.with_(**train_set)
-    model_config = None
-    if model_set or init_path is not None:
-        from stages.nets.config import ModelConfig
-        from stages.nets.config import preset as model_preset
-        from stages.nets.weights import read_model_json
-
-        # fine-tuning keeps the architecture of the model it starts from (the preset's may have changed since),
-        # with the preset's theta_c (a fine-tuned model's confidences are those of a short run), fine read-out
-        # and score temperature
-        base = model_preset(preset)
-        if init_path is not None:
-            base = ModelConfig.from_json(read_model_json(init_path)).with_(
-                threshold=base.threshold, fine_readout=base.fine_readout, temperature=base.temperature)
-        try:
-            model_config = base.with_(**model_set)
-        except (TypeError, ValueError) as e:
-            raise InputError(f"--set: {e}") from None
+    model_config = _model_config(preset, model_set, init_path)
     if (output / "last.safetensors").exists() and not resume:
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
     rank, world = init_distributed(resolve_device(device))
@@ -128,7 +120,8 @@ def train_cmd(
                      model_config=model_config,
                      log=(lambda s: None) if quiet else (lambda s: err.print(s, soft_wrap=True)))
     for c in caught:
-        if not quiet and init_path is None and "random initialisation" in str(c.message):
+        if not quiet and init_path is None and ("random initialisation" in str(c.message)
+                                                 or "keeps its random weights" in str(c.message)):
             warn(str(c.message))
     if resume and tr.resume():
         err.print(f"resumed at epoch {tr.epoch}, step {tr.global_step} ({tr.train_seconds / 60:.1f} minutes "
@@ -191,6 +184,27 @@ def _parse_settings(items: list[str]) -> tuple[dict, dict]:
         else:
             raise InputError(f"--set {key!r}: not a training or model setting")
     return out
+
+
+def _model_config(preset: str, model_set: dict, init_path: Path | None):
+    """The run's ModelConfig, or None for the preset's own. Fine-tuning keeps the architecture of the model it
+    starts from (the preset's may have changed since), with the preset's theta_c (a fine-tuned model's confidences
+    are those of a short run), fine read-out and score temperature; the --set model keys go on top."""
+    if not model_set and init_path is None:
+        return None
+    from stages.errors import InputError
+    from stages.nets.config import ModelConfig
+    from stages.nets.config import preset as model_preset
+    from stages.nets.weights import read_model_json
+
+    base = model_preset(preset)
+    if init_path is not None:
+        base = ModelConfig.from_json(read_model_json(init_path)).with_(
+            threshold=base.threshold, fine_readout=base.fine_readout, temperature=base.temperature)
+    try:
+        return base.with_(**model_set)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"--set: {e}") from None
 
 
 def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbone_weights: str | None,

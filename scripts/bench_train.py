@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import os
+import sys
 import tempfile
 import time
 import warnings
@@ -34,18 +35,25 @@ def time_steps(scene: str, gaussians: int | None, steps: int, reuse: bool, run_d
                settings: tuple[dict, dict] = ({}, {})) -> tuple[float, dict, int]:
     """(median step seconds, {part: median seconds}, points in the scene input) over steps 3.. of epoch 0;
     ``run_dir`` keeps the depth maps rendered for the ground truth, so that a second call does not redo them.
-    ``settings``: (training, model) settings on top of the cpu preset's, as ``gsvisloc train --set`` takes."""
+    ``settings``: (training, model) settings on top of the cpu preset's, as ``gsvisloc train --set`` takes. The run
+    starts where ``gsvisloc train`` would (``--init-from auto``: the shipped model when the architecture is its),
+    so that what the recipe resolves from the start (the frozen first KPConv stage) is what is timed."""
     import torch
 
-    from stages.nets.config import preset
+    from gsvisloc_cli.cmd_train import _model_config, _resolve_init
     from stages.training.config import TrainConfig
     from stages.training.loop import Trainer
 
-    mcfg = preset("cpu") if gaussians is None else preset("cpu").with_(num_gaussians=gaussians)
-    mcfg = mcfg.with_(**settings[1])
+    model_set = {**settings[1], **({} if gaussians is None else dict(num_gaussians=gaussians))}
+    ablate = {k: settings[0][k] for k in ("scene_encoder", "align", "fine_level") if k in settings[0]}
+    init_path, digest, note = _resolve_init("auto", "cpu", model_set, ablate, None, None)
+    if note and init_path is None:
+        print(f"({settings}: {note})", file=sys.stderr)
+    mcfg = _model_config("cpu", model_set, init_path)
+    cfg = TrainConfig.for_preset("cpu", minutes=30, init_from=digest, **settings[0])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tr = Trainer(TrainConfig.for_preset("cpu", minutes=30, **settings[0]), [scene], run_dir, model_config=mcfg)
+        tr = Trainer(cfg, [scene], run_dir, model_config=mcfg, init_from=init_path)
     m, times = tr.model, collections.defaultdict(list)
     if not reuse:
         m._geometry_cache = lambda scene_in, feats: {}  # a fresh cache at every call: nothing reused

@@ -475,6 +475,15 @@ def test_init_from_starts_at_the_checkpoints_weights(tiny_synth, tmp_path):
         trained = Trainer(TrainConfig(epochs=1, init_from=digest, freeze_scene_stage0=False), [tiny_synth],
                           tmp_path / "f", model_config=TINY, init_from=ckpt)
     assert all(p.requires_grad for p in trained.model.scene_encoder.s1.parameters())
+    # a start whose model has no KPConv encoder (the run takes the checkpoint's model) has no stage to freeze
+    linear = TINY.with_(scene_encoder="linear")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        lin = Trainer(TrainConfig(epochs=1), [tiny_synth], tmp_path / "g", model_config=linear).save()
+        Trainer(TrainConfig(epochs=1, init_from=sha256_file(lin)), [tiny_synth], tmp_path / "h", model_config=linear,
+                init_from=lin)
+    with pytest.raises(InputError, match="freeze_scene_stage0 'False'"):  # a --set value that is no JSON boolean
+        TrainConfig(freeze_scene_stage0="False")
     with pytest.raises(InputError, match="another checkpoint"):  # the config must name this checkpoint
         Trainer(TrainConfig(epochs=1, init_from="0" * 64), [tiny_synth], tmp_path / "d", model_config=TINY,
                 init_from=ckpt)
@@ -529,6 +538,28 @@ def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
     assert meta["train"]["config"]["init_from"] == sha256_file(shipped_model("default"))
     assert meta["train"]["global_step"] == 1 and meta["model"]["name"] == "cpu"
     assert meta["train"]["config"]["lr"] == 1e-3  # the recipe's rate
+    # fine-tuning leaves the KPConv encoder's first stage as shipped (auto); the step moved the rest
+    from safetensors.torch import load_file
+
+    before, after = load_file(str(shipped_model("default"))), load_file(str(run / "last.safetensors"))
+    s1 = [k for k in after if k.startswith("scene_encoder.s1.") and after[k].is_floating_point()]
+    assert meta["train"]["config"]["freeze_scene_stage0"] is None and s1
+    assert all(torch.equal(after[k], before[k]) for k in s1)
+    assert any(not torch.equal(after[k], before[k]) for k in after if k.startswith("scene_encoder.s2."))
+    # a fine-tuning folder made before that default (all trained; no such key) resumes as it was, not refused
+    old = tmp_path / "old"
+    args = ["train", "--scenes", str(tiny_synth), "-o", str(old), "--image-size", "160x120", "--minutes", "0", "-q"]
+    assert CliRunner().invoke(app, args + ["--set", "freeze_scene_stage0=false"]).exit_code == 0
+    meta = json.loads((old / "last.json").read_text())
+    del meta["train"]["config"]["freeze_scene_stage0"]
+    (old / "last.json").write_text(json.dumps(meta))
+    r = CliRunner().invoke(app, args + ["--resume"])
+    assert r.exit_code == 0, r.output
+    # while a frozen run asked to train the stage on resume is refused, saying why
+    r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(run), "--image-size", "160x120",
+                                 "--minutes", "0", "--init-from", "default", "--resume", "-q", "--set",
+                                 "freeze_scene_stage0=false"])
+    assert r.exit_code == 2 and "freeze_scene_stage0 True (now False)" in r.output, r.output
     # the run has the shipped model's architecture, whatever the preset's is now, the preset's theta_c and fine
     # read-out, and the image size asked for
     shipped = json.loads(shipped_model("default").with_suffix(".json").read_text())["model"]

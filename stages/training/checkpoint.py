@@ -67,7 +67,8 @@ def resume(tr, tag: str = "last") -> bool:
     saved = json.loads(path.with_suffix(".json").read_text())
     meta = saved["train"]
     saved_model = ModelConfig.from_json(saved["model"])
-    then, now = trajectory(TrainConfig.from_json(meta["config"])), trajectory(tr.cfg)
+    then = trajectory(TrainConfig.from_json(meta["config"]), saved_model.scene_encoder)
+    now = trajectory(tr.cfg, tr.mcfg.scene_encoder)
     then.update({f"model.{k}": v for k, v in saved_model.to_json().items()})
     now.update({f"model.{k}": v for k, v in tr.mcfg.to_json().items()})
     diff = [f"{k} {then.get(k)} (now {now.get(k)})" for k in _differing(then, now)]

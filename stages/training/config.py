@@ -113,6 +113,8 @@ class TrainConfig:
             raise InputError(f"amp {self.amp!r}: expected bf16 (or none)")
         if self.minutes is not None and self.minutes < 0:
             raise InputError(f"--minutes {self.minutes} must not be negative")
+        if self.freeze_scene_stage0 not in (None, True, False):
+            raise InputError(f"freeze_scene_stage0 {self.freeze_scene_stage0!r}: expected true, false or null (auto)")
         if self.steps is not None and self.steps < 1:
             raise InputError(f"--steps {self.steps} must be at least 1")
 
@@ -124,12 +126,13 @@ class TrainConfig:
         given = {k: v for k, v in overrides.items() if v is not None}
         return cls(preset=preset, **{**RECIPES[preset], **given})
 
-    def stage0_frozen(self) -> bool:
+    def stage0_frozen(self, model_scene_encoder: str = "kpconv") -> bool:
         """Whether the KPConv encoder's first stage is frozen: the setting, or when auto (None) whether the run
-        starts from trained weights (and has that encoder)."""
+        starts from trained weights and its model (``model_scene_encoder``, the model config's, unless this
+        config's ablation switch overrides it) has that encoder."""
         if self.freeze_scene_stage0 is None:
-            return self.init_from is not None and self.scene_encoder in (None, "kpconv")
-        return bool(self.freeze_scene_stage0)
+            return self.init_from is not None and (self.scene_encoder or model_scene_encoder) == "kpconv"
+        return self.freeze_scene_stage0
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -147,7 +150,7 @@ class TrainConfig:
         return replace(self, **changes)
 
 
-def trajectory(cfg: TrainConfig) -> dict:
+def trajectory(cfg: TrainConfig, model_scene_encoder: str = "kpconv") -> dict:
     """The settings that decide which steps a run takes (a resumed run may extend epochs, minutes or steps, or change
     validation).
 
@@ -155,7 +158,7 @@ def trajectory(cfg: TrainConfig) -> dict:
     which sees the value they resolve to: ``--scene-encoder kpconv`` given or not is the same run.
     """
     d = cfg.to_json()
-    d["freeze_scene_stage0"] = cfg.stage0_frozen()  # auto or given, the same steps
+    d["freeze_scene_stage0"] = cfg.stage0_frozen(model_scene_encoder)  # auto or given, the same steps
     for k in ("epochs", "minutes", "steps", "val_views", "val_thresholds", "checkpoint_every", "scene_encoder", "align",
               "fine_level"):
         d.pop(k)

@@ -108,11 +108,11 @@ class Trainer:
                 dist.broadcast(p, 0)
         if cfg.freeze_image_encoder:
             self.model.image_encoder.backbone.requires_grad_(False)
-        if cfg.stage0_frozen():
+        if cfg.stage0_frozen(mcfg.scene_encoder):
             if mcfg.scene_encoder != "kpconv":
                 raise InputError("freeze_scene_stage0 needs the KPConv scene encoder")
             self.model.scene_encoder.s1.requires_grad_(False)
-            if init_from is None:
+            if init_from is None and cfg.init_from is None:  # (a resumed fine-tuning run loads its own weights)
                 import warnings
 
                 warnings.warn("freeze_scene_stage0 without --init-from: the first stage keeps its random weights")
