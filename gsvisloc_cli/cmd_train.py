@@ -67,7 +67,7 @@ def train_cmd(
                                        "changes it, no --backbone-weights), else random weights; it says which. "
                                        "none: random weights (training from scratch). A run from trained "
                                        "weights does not train the KPConv encoder's first stage (level per "
-                                       "step, 0.79x the time; --set freeze_scene_stage0=false trains it). "
+                                       "step, 0.81x the time; --set freeze_scene_stage0=false trains it). "
                                        "default or a checkpoint: "
                                        "that model, whose architecture the run takes (--set model keys on top "
                                        "must not change it; its point_layout may differ). The shipped model "

@@ -31,15 +31,14 @@ def _wrap(obj, name: str, label: str, times: dict) -> None:
     setattr(obj, name, timed)
 
 
-def time_steps(scene: str, gaussians: int | None, steps: int, reuse: bool, run_dir: str,
-               settings: tuple[dict, dict] = ({}, {})) -> tuple[float, dict, int]:
-    """(median step seconds, {part: median seconds}, points in the scene input) over steps 3.. of epoch 0;
-    ``run_dir`` keeps the depth maps rendered for the ground truth, so that a second call does not redo them.
-    ``settings``: (training, model) settings on top of the cpu preset's, as ``gsvisloc train --set`` takes. The run
-    starts where ``gsvisloc train`` would (``--init-from auto``: the shipped model when the architecture is its),
-    so that what the recipe resolves from the start (the frozen first KPConv stage) is what is timed."""
-    import torch
-
+def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: str,
+                       settings: tuple[dict, dict] = ({}, {})) -> tuple[object, dict]:
+    """A Trainer whose model stages and optimizer step record their seconds into the returned dict (the backward is
+    recorded by :func:`time_interleaved`). ``run_dir`` keeps the depth maps rendered for the ground truth, so that
+    a second Trainer does not redo them. ``settings``: (training, model) settings on top of the cpu preset's, as
+    ``gsvisloc train --set`` takes. The run starts where ``gsvisloc train`` would (``--init-from auto``: the
+    shipped model when the architecture is its), so that what the recipe resolves from the start (the frozen first
+    KPConv stage) is what is timed."""
     from gsvisloc_cli.cmd_train import _model_config, _resolve_init
     from stages.training.config import TrainConfig
     from stages.training.loop import Trainer
@@ -61,25 +60,41 @@ def time_steps(scene: str, gaussians: int | None, steps: int, reuse: bool, run_d
                              (m.aligner, "forward", "aligner"), (m.coarse, "log_confidence", "coarse"),
                              (m.fine, "heatmap", "fine"), (tr.opt, "step", "step")):
         _wrap(obj, name, label, times)
+    return tr, times
+
+
+def time_interleaved(trainers: list[tuple[object, dict]], steps: int) -> list[tuple[float, dict, int]]:
+    """Step the trainers in turn (step k of each before step k + 1 of any), so that the machine's drift and the
+    position of a variant in the process (a first Trainer ran 0.3-0.5 s slower per step than later ones) fall on
+    all alike. -> per trainer (median step seconds, {part: median seconds}, points in the scene input) over steps
+    3.. of epoch 0."""
+    import torch
+
+    current: dict = {}
     backward = torch.Tensor.backward
 
     def timed_backward(self, *a, **k):
         t = time.perf_counter()
         backward(self, *a, **k)
-        times["backward"].append(time.perf_counter() - t)
+        current["times"]["backward"].append(time.perf_counter() - t)
 
     torch.Tensor.backward = timed_backward
+    totals: list[list[float]] = [[] for _ in trainers]
     try:
-        total = []
         for k in range(steps):
-            t = time.perf_counter()
-            tr.train_step(0, k)
-            total.append(time.perf_counter() - t)
+            for (tr, times), total in zip(trainers, totals):
+                current["times"] = times
+                t = time.perf_counter()
+                tr.train_step(0, k)
+                total.append(time.perf_counter() - t)
     finally:
         torch.Tensor.backward = backward
     skip = 2  # the first steps prepare the scene input and warm up
-    n = len(tr._scene_input(tr.train_scenes[0], 0, 0).pyramid.points[0])
-    return float(np.median(total[skip:])), {k: float(np.median(v[skip:])) for k, v in times.items()}, n
+    out = []
+    for (tr, times), total in zip(trainers, totals):
+        n = len(tr._scene_input(tr.train_scenes[0], 0, 0).pyramid.points[0])
+        out.append((float(np.median(total[skip:])), {k: float(np.median(v[skip:])) for k, v in times.items()}, n))
+    return out
 
 
 def bench_train_step(args) -> str:
@@ -95,13 +110,12 @@ def bench_train_step(args) -> str:
     cols = [("scene geometry reused (training)", True, ({}, {}))] + [(f"`{v}`", True, st) for v, st in variants]
     if not variants:
         cols.append(("computed at every step", False, ({}, {})))
-    rows = []
     with tempfile.TemporaryDirectory() as run_dir:
-        for _, reuse, st in cols:
-            rows.append(time_steps(args.scene, args.train_gaussians, steps, reuse, run_dir, st))
+        rows = time_interleaved([make_timed_trainer(args.scene, args.train_gaussians, reuse, run_dir, st)
+                                 for _, reuse, st in cols], steps)
     n = rows[0][2]
     out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch 4 at 320x240, "
-           f"{torch.get_num_threads()} threads (median of steps 3-{steps}, seconds)", "",
+           f"{torch.get_num_threads()} threads (median of steps 3-{steps}, the columns' steps interleaved, seconds)", "",
            "| part | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for key, label in PARTS:
         out.append(f"| {label} | " + " | ".join(f"{r[1].get(key, 0):.3f}" for r in rows) + " |")

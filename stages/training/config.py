@@ -22,7 +22,8 @@ RECIPES = {
                   fine_target="l2", freeze_scene_stage0=False),
 }
 # The cpu recipe's first KPConv stage is frozen when a run fine-tunes (freeze_scene_stage0 None, auto): level with
-# training it at equal steps and 0.79x the time per step (room104, EXPERIMENTS.md); from random weights it trains.
+# training it at equal steps on room104, ahead on room105, 0.81x the time per step (EXPERIMENTS.md); from random
+# weights it trains.
 # A run that starts from trained weights (``--init-from``) takes the recipe's rate too: fine-tuning a model of the
 # current design at 1e-3 was ahead of 3e-4 (room101, EXPERIMENTS.md; 3e-4 was better only for the model of the
 # first design shipped before)
