@@ -65,15 +65,15 @@ def train_cmd(
                                        "default): the shipped default model (fine-tuning) when the run's model "
                                        "has its architecture (the cpu preset, no --set or ablation switch that "
                                        "changes it, no --backbone-weights), else random weights; it says which. "
-                                       "none: random weights (training from scratch). A run from trained "
-                                       "weights does not train the KPConv encoder's first stage (level per "
-                                       "step, 0.81x the time; --set freeze_scene_stage0=false trains it). "
-                                       "default or a checkpoint: "
+                                       "none: random weights (training from scratch). default or a checkpoint: "
                                        "that model, whose architecture the run takes (--set model keys on top "
                                        "must not change it; its point_layout may differ). The shipped model "
                                        "was measured the faster start into a new room, not into an orbit "
                                        "object: there --set point_layout=adaptive, from random weights, was "
-                                       "far ahead (README, EXPERIMENTS.md)."),
+                                       "far ahead (README, EXPERIMENTS.md). With the cpu recipe a new run from "
+                                       "trained weights (a KPConv encoder) does not train the encoder's first "
+                                       "stage (0.81x the time per step; --set freeze_scene_stage0=false trains "
+                                       "it)."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
     settings: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE",
                                                  help="Any training or model setting, for experiments (e.g. "

@@ -301,7 +301,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--presets", default="cpu,paper", help="match case: which model presets")
     ap.add_argument("--scene", help="train-step case: the scene folder to train on")
-    ap.add_argument("--train-gaussians", type=int, help="train-step case: Gaussians in (default: the cpu preset's)")
+    ap.add_argument("--train-gaussians", type=int, help="train-step case: Gaussians in (default: the cpu preset's; another number is "
+                         "another model input, so every column starts from random weights and trains the first "
+                         "KPConv stage, as `train` would)")
     ap.add_argument("--variant", action="append", metavar="KEY=VALUE[,KEY=VALUE]",
                     help="train-step case: also time the step with these settings (as `gsvisloc train --set` "
                          "takes them); repeat for several")

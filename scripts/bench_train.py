@@ -1,7 +1,9 @@
 """``bench.py train-step``: where a training step's time goes (the cpu preset's recipe, one scene).
 
 Times each part of ``Trainer.train_step`` by wrapping the model's stages and the backward pass, with the scene
-encoder's reuse of the scene geometry on (as training runs) and off (every step computes it again).
+encoder's reuse of the scene geometry on (as training runs) and off (every step computes it again, the frozen first
+stage's output included), or with the given ``--variant`` settings. Every column starts where ``gsvisloc train``
+would, and the columns' steps are interleaved; every column's Trainer is held at once (memory grows with them).
 """
 from __future__ import annotations
 
