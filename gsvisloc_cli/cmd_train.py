@@ -96,15 +96,16 @@ def train_cmd(
     train_set, model_set = _parse_settings(settings or [])
     ablate = {k: v for k, v in (("scene_encoder", scene_encoder), ("align", False if no_align else None),
                                 ("fine_level", False if coarse_only else None)) if v is not None}
-    init_path, init_digest, note = _resolve_init(init_from, preset, model_set, ablate, backbone_weights,
-                                              output if resume else None)
+    # the training settings a resumed folder recorded (read once: the start and the frozen stage follow them)
+    recorded = json.loads((output / "last.json").read_text())["train"]["config"] \
+        if resume and (output / "last.json").is_file() else None
+    init_path, init_digest, note = _resolve_init(init_from, preset, model_set, ablate, backbone_weights, recorded)
     cfg = TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
                                  image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
                                  schedule=schedule, augment=augment, minutes=minutes, steps=steps, **ablate,
                                  init_from=init_digest)
-    if resume and "freeze_scene_stage0" not in train_set and (output / "last.json").is_file():
+    if recorded is not None and "freeze_scene_stage0" not in train_set:
         # a folder made before the setting's auto default (or without it) resumes with what it recorded
-        recorded = json.loads((output / "last.json").read_text())["train"]["config"]
         train_set["freeze_scene_stage0"] = recorded.get("freeze_scene_stage0", False)
     cfg = cfg.with_(**train_set)
     model_config = _model_config(preset, model_set, init_path)
@@ -208,16 +209,15 @@ def _model_config(preset: str, model_set: dict, init_path: Path | None):
 
 
 def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbone_weights: str | None,
-                  resumed: Path | None) -> tuple[Path | None, str | None, str | None]:
+                  recorded: dict | None) -> tuple[Path | None, str | None, str | None]:
     """``--init-from`` -> (checkpoint to start from or None, the sha256 the run records, a line to print).
 
     ``auto`` starts from the shipped default model when the run's model (the preset with the --set model keys
     and the ablation switches) has its architecture: measured ahead of random weights at equal steps on every
     new room tried, level on an orbit object (EXPERIMENTS.md). A resumed run keeps what its folder recorded
-    (its checkpoint replaces the weights anyway), so that folders made before auto existed, or with --init-from
-    none, resume unchanged. Each checkpoint file is hashed once here."""
-    import json
-
+    (``recorded``: the training config in its last.json; its checkpoint replaces the weights anyway), so that
+    folders made before auto existed, or with --init-from none, resume unchanged. Each checkpoint file is hashed
+    once here."""
     if value == "none":
         return None, None, None
     if value != "auto":
@@ -231,11 +231,11 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
     from .weights import shipped_model
 
     shipped = shipped_model("default")
-    if resumed is not None and (resumed / "last.json").is_file():
-        recorded = json.loads((resumed / "last.json").read_text())["train"]["config"].get("init_from")
-        if recorded is not None and shipped is not None and recorded == _sha256(shipped):
-            return shipped, recorded, None  # as --init-from default: the run keeps the shipped model's architecture
-        return None, recorded, None
+    if recorded is not None:
+        digest = recorded.get("init_from")
+        if digest is not None and shipped is not None and digest == _sha256(shipped):
+            return shipped, digest, None  # as --init-from default: the run keeps the shipped model's architecture
+        return None, digest, None
     scratch = "random initialisation (--init-from auto): "
     if shipped is None:
         return None, None, scratch + "the shipped default model is missing"

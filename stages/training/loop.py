@@ -112,7 +112,7 @@ class Trainer:
             if mcfg.scene_encoder != "kpconv":
                 raise InputError("freeze_scene_stage0 needs the KPConv scene encoder")
             self.model.scene_encoder.s1.requires_grad_(False)
-            if init_from is None and cfg.init_from is None:  # (a resumed fine-tuning run loads its own weights)
+            if cfg.init_from is None:  # no start recorded (a resumed fine-tuning run records one and loads its own)
                 import warnings
 
                 warnings.warn("freeze_scene_stage0 without --init-from: the first stage keeps its random weights")
