@@ -60,20 +60,23 @@ def train_cmd(
                                                  "RUN/snapshots/ (a learning curve at equal steps)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run folder's last checkpoint."),
     backbone_weights: Optional[str] = typer.Option(None, help="ConvFormer ImageNet checkpoint file (or 'hub')."),
-    init_from: str = typer.Option("auto", "--init-from", metavar="auto|none|default|CKPT",
+    init_from: str = typer.Option("auto", "--init-from", metavar="auto|none|default|object|CKPT",
                                   help="The weights the run starts from, with a fresh optimizer. auto (the "
-                                       "default): the shipped default model (fine-tuning) when the run's model "
-                                       "has its architecture (the cpu preset, no --set or ablation switch that "
-                                       "changes it, no --backbone-weights), else random weights; it says which. "
-                                       "none: random weights (training from scratch). default or a checkpoint: "
-                                       "that model, whose architecture the run takes (--set model keys on top "
-                                       "must not change it; its point_layout may differ). The shipped model "
-                                       "was measured the faster start into a new room, not into an orbit "
-                                       "object: there --set point_layout=adaptive, from random weights, was "
-                                       "far ahead (README, EXPERIMENTS.md). With the cpu recipe a new run from "
-                                       "trained weights (a KPConv encoder) does not train the encoder's first "
-                                       "stage (0.81x the time per step; --set freeze_scene_stage0=false trains "
-                                       "it)."),
+                                       "default): the first shipped model whose architecture the run's model "
+                                       "has (the default room model, else the object model, which has the "
+                                       "adaptive point layout; no --set or ablation switch that changes it, no "
+                                       "--backbone-weights), else random weights; it says which. none: random "
+                                       "weights (training from scratch). default, object or a checkpoint: that "
+                                       "model, whose architecture the run takes (--set model keys on top must "
+                                       "not change it; its point_layout may differ). With the cpu recipe a new "
+                                       "run under auto or none that is not given --set point_layout measures "
+                                       "its scenes: where half the Gaussians lie in under 5 % of a uniform "
+                                       "grid's cells in every scene (an object-centric scene) it takes the "
+                                       "adaptive layout, else the grid; it says which. Each start was measured "
+                                       "ahead of random weights on scenes of its kind (README, EXPERIMENTS.md). "
+                                       "With the cpu recipe a new run from trained weights (a KPConv encoder) "
+                                       "does not train the encoder's first stage (--set "
+                                       "freeze_scene_stage0=false trains it)."),
     seed: int = typer.Option(0, help="Seed of every random choice (resumed runs take the same steps)."),
     settings: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE",
                                                  help="Any training or model setting, for experiments (e.g. "
@@ -96,9 +99,12 @@ def train_cmd(
     train_set, model_set = _parse_settings(settings or [])
     ablate = {k: v for k, v in (("scene_encoder", scene_encoder), ("align", False if no_align else None),
                                 ("fine_level", False if coarse_only else None)) if v is not None}
-    # the training settings a resumed folder recorded (read once: the start and the frozen stage follow them)
-    recorded = json.loads((output / "last.json").read_text())["train"]["config"] \
-        if resume and (output / "last.json").is_file() else None
+    # what a resumed folder recorded (read once: the layout, the start and the frozen stage follow it)
+    saved = json.loads((output / "last.json").read_text()) if resume and (output / "last.json").is_file() else None
+    recorded = saved["train"]["config"] if saved is not None else None
+    if (output / "last.safetensors").exists() and not resume:
+        raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
+    layout_note = _auto_layout(preset, model_set, ablate, init_from, scenes, saved)
     init_path, init_digest, note = _resolve_init(init_from, preset, model_set, ablate, backbone_weights, recorded)
     cfg = TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
                                  image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
@@ -109,12 +115,11 @@ def train_cmd(
         train_set["freeze_scene_stage0"] = recorded.get("freeze_scene_stage0", False)
     cfg = cfg.with_(**train_set)
     model_config = _model_config(preset, model_set, init_path)
-    if (output / "last.safetensors").exists() and not resume:
-        raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
     rank, world = init_distributed(resolve_device(device))
     quiet = quiet or rank != 0  # under torchrun only rank 0 talks
-    if note and not quiet:
-        err.print(note, soft_wrap=True)
+    for line in (layout_note, note):
+        if line and not quiet:
+            err.print(line, soft_wrap=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         tr = Trainer(cfg, scenes, output, test_scenes, backbone_weights, resolve_device(device), init_from=init_path,
@@ -208,16 +213,45 @@ def _model_config(preset: str, model_set: dict, init_path: Path | None):
         raise InputError(f"--set: {e}") from None
 
 
+def _auto_layout(preset: str, model_set: dict, ablate: dict, init_from: str, scenes: list[Path],
+                 saved: dict | None) -> str | None:
+    """The cpu recipe's point layout when the run is not told one (``--set point_layout``) and does not start
+    from a named model (whose layout it takes): a new run measures its training scenes (stages/training/layout.py:
+    an object-centric scene gets the adaptive layout, a room the grid), a resumed one keeps its folder's. Sets
+    ``model_set["point_layout"]``; -> the line to print, or None."""
+    if preset != "cpu" or "point_layout" in model_set or init_from not in ("auto", "none") \
+            or ablate.get("scene_encoder", "kpconv") != "kpconv":
+        return None
+    if saved is not None:
+        model_set["point_layout"] = saved["model"].get("point_layout", "grid")
+        return None
+    from stages.nets.config import preset as model_preset
+    from stages.training.layout import CONCENTRATED, scene_layout
+
+    try:
+        mcfg = model_preset(preset).with_(**model_set)
+    except (TypeError, ValueError):
+        return None  # a bad --set: the run's own check says what is wrong
+    layout, shares = scene_layout(scenes, mcfg)
+    model_set["point_layout"] = layout
+    share = " / ".join(f"{100 * s:.1f}" for s in shares) if len(shares) <= 4 else \
+        f"{100 * min(shares):.1f}-{100 * max(shares):.1f}"
+    return (f"point layout: {layout} (half the Gaussians lie in {share} % of a uniform grid's cells; under "
+            f"{100 * CONCENTRATED:.0f} % in every training scene, an object-centric scene, takes the adaptive layout; "
+            f"--set point_layout={'grid' if layout == 'adaptive' else 'adaptive'} overrides)")
+
+
 def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbone_weights: str | None,
                   recorded: dict | None) -> tuple[Path | None, str | None, str | None]:
     """``--init-from`` -> (checkpoint to start from or None, the sha256 the run records, a line to print).
 
-    ``auto`` starts from the shipped default model when the run's model (the preset with the --set model keys
-    and the ablation switches) has its architecture: measured ahead of random weights at equal steps on every
-    new room tried, level on an orbit object (EXPERIMENTS.md). A resumed run keeps what its folder recorded
-    (``recorded``: the training config in its last.json; its checkpoint replaces the weights anyway), so that
-    folders made before auto existed, or with --init-from none, resume unchanged. Each checkpoint file is hashed
-    once here."""
+    ``auto`` starts from the first shipped start (``AUTO_STARTS``: the default room model, then the object
+    model where it is shipped) whose architecture the run's model (the preset with the --set model keys, the
+    point layout included, and the ablation switches) has: the default model was measured ahead of random
+    weights at equal steps on every new room tried (EXPERIMENTS.md). A resumed run keeps what its folder
+    recorded (``recorded``: the training config in its last.json; its checkpoint replaces the weights anyway),
+    so that folders made before auto existed, or with --init-from none, resume unchanged. Each checkpoint file
+    is hashed once here."""
     if value == "none":
         return None, None, None
     if value != "auto":
@@ -228,16 +262,17 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
     from stages.nets.weights import read_model_json
     from stages.training.checkpoint import architecture_diff
 
-    from .weights import shipped_model
+    from .weights import AUTO_STARTS, shipped_model
 
-    shipped = shipped_model("default")
+    starts = [(name, path) for name in AUTO_STARTS if (path := shipped_model(name)) is not None]
     if recorded is not None:
         digest = recorded.get("init_from")
-        if digest is not None and shipped is not None and digest == _sha256(shipped):
-            return shipped, digest, None  # as --init-from default: the run keeps the shipped model's architecture
+        for name, path in starts:
+            if digest is not None and digest == _sha256(path):
+                return path, digest, None  # as --init-from NAME: the run keeps that model's architecture
         return None, digest, None
     scratch = "random initialisation (--init-from auto): "
-    if shipped is None:
+    if not starts:
         return None, None, scratch + "the shipped default model is missing"
     if backbone_weights:
         return None, None, scratch + "--backbone-weights given"
@@ -245,19 +280,24 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
         run_model = model_preset(preset).with_(**model_set, **ablate)
     except (TypeError, ValueError):
         return None, None, None  # a bad --set: the run's own check below says what is wrong
-    saved = ModelConfig.from_json(read_model_json(shipped))
-    diff = architecture_diff(saved, run_model, same_inputs=True)
+    nearest = None
+    for name, path in starts:
+        saved = ModelConfig.from_json(read_model_json(path))
+        diff = architecture_diff(saved, run_model, same_inputs=True)
+        if not diff:
+            return path, _sha256(path), (f"starting from the shipped {name} model (fine-tuning; --init-from none "
+                                         "trains from random weights)")
+        if nearest is None or len(diff) < len(nearest[2]):
+            nearest = (name, saved, diff)
+    name, saved, diff = nearest
     if "name" in diff:
-        return None, None, scratch + f"the shipped default model is of the {saved.name} preset"
-    if diff:
-        return None, None, scratch + f"this run's model differs from the shipped default's ({', '.join(diff)})"
-    return shipped, _sha256(shipped), ("starting from the shipped default model (fine-tuning; --init-from none trains "
-                                        "from random weights)")
+        return None, None, scratch + f"the shipped {name} model is of the {saved.name} preset"
+    return None, None, scratch + f"this run's model differs from the shipped {name}'s ({', '.join(diff)})"
 
 
 def _init_path(value: str) -> Path:
     """``--init-from``: a checkpoint path, or the name of a model in the shipped weights folder (``default``,
-    ``demo_room``) when no such file exists."""
+    ``object``, ``demo_room``) when no such file exists."""
     from .weights import shipped_model
 
     p = Path(value)

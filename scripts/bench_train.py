@@ -39,14 +39,19 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
     recorded by :func:`time_interleaved`). ``run_dir`` keeps the depth maps rendered for the ground truth, so that
     a second Trainer does not redo them. ``settings``: (training, model) settings on top of the cpu preset's, as
     ``gsvisloc train --set`` takes. The run starts where ``gsvisloc train`` would (``--init-from auto``: the
-    shipped model when the architecture is its), so that what the recipe resolves from the start (the frozen first
-    KPConv stage) is what is timed."""
-    from gsvisloc_cli.cmd_train import _model_config, _resolve_init
+    shipped model when the architecture is its, after the point layout the scene takes), so that what the recipe
+    resolves from the start (the frozen first KPConv stage) is what is timed."""
+    from pathlib import Path
+
+    from gsvisloc_cli.cmd_train import _auto_layout, _model_config, _resolve_init
     from stages.training.config import TrainConfig
     from stages.training.loop import Trainer
 
     model_set = {**settings[1], **({} if gaussians is None else dict(num_gaussians=gaussians))}
     ablate = {k: settings[0][k] for k in ("scene_encoder", "align", "fine_level") if k in settings[0]}
+    layout = _auto_layout("cpu", model_set, ablate, "auto", [Path(scene)], None)
+    if layout:
+        print(f"({settings}: {layout})", file=sys.stderr)
     init_path, digest, note = _resolve_init("auto", "cpu", model_set, ablate, None, None)
     if note and init_path is None:
         print(f"({settings}: {note})", file=sys.stderr)

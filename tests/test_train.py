@@ -578,8 +578,9 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     """`train` with no --init-from (auto) starts from the shipped default model: the run records its sha256 and,
     one warm-up step later, its weights are the shipped ones to within the step's size (random weights are not);
     `--init-from none`, a --set that changes the architecture, or --backbone-weights give random weights and
-    say so (and so does another point layout, which `--init-from default` still fine-tunes: no weight depends
-    on it); a folder made with random weights resumes under the auto default."""
+    say so; the adaptive point layout starts from the shipped object model (and `--init-from default` still
+    fine-tunes the default model under it: no weight depends on the layout); a folder made with random weights
+    resumes under the auto default."""
     import json
 
     from safetensors.torch import load_file
@@ -612,8 +613,11 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     assert init is None and drift > 0.05
     assert "random initialisation (--init-from auto): this run's model differs from the shipped default's " \
            "(attn_pairs)" in out
-    out, init, drift = run("layout", "--set", "point_layout=adaptive")  # auto: only the shipped model's own inputs
-    assert init is None and drift > 0.05 and "differs from the shipped default's (point_layout)" in out
+    out, init, drift = run("layout", "--set", "point_layout=adaptive")  # auto: the start of that layout
+    assert init == sha256_file(shipped_model("object")) and "starting from the shipped object model" in out
+    assert drift > 0.05  # the object model's weights, not the default's
+    out, init, drift = run("layout_arch", "--set", "point_layout=adaptive", "--set", "attn_pairs=2")
+    assert init is None and "differs from the shipped object's (attn_pairs)" in out  # named after the nearest
     out, init, drift = run("layout_ft", "--set", "point_layout=adaptive", "--init-from", "default")
     assert init == digest and drift < 1e-3  # named, it fine-tunes: no weight depends on the layout
     out, init, drift = run("temp", "--set", "temperature=0.05")  # no weight depends on the score's scale either

@@ -1,7 +1,9 @@
 """The shipped models in this folder (README "The shipped model"), each NAME.safetensors + NAME.json:
 
 - ``default``: a single-scene model of the dev room (``scripts/default_model.sh``), the default ``--model`` of every
-  command and the start of every ``train`` run (``--init-from auto``);
+  command and the start of a ``train`` run under the grid layout (``--init-from auto``);
+- ``object``: a single-scene model of the dev object (``scripts/object_model.sh``, the adaptive point layout), the
+  start of a ``train`` run whose scene takes that layout (an object-centric scene, ``--init-from auto``);
 - ``demo_room``: the demo room's single-scene model (trained on its mapping views by the default recipe,
   ``scripts/demo_model.sh``), used by ``gsvisloc demo``.
 """
@@ -10,6 +12,9 @@ from __future__ import annotations
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+# the shipped models `train --init-from auto` may start from, in this order: the first whose architecture (point
+# layout included) is the run's
+AUTO_STARTS = ("default", "object")
 
 
 def shipped_model(name: str = "default") -> Path | None:

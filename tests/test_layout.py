@@ -1,0 +1,82 @@
+"""The point layout a new cpu-recipe run takes by itself (stages/training/layout.py, cmd_train._auto_layout)."""
+import json
+
+import numpy as np
+import pytest
+
+from stages.training.layout import CONCENTRATED, choose_layout, encoder_means, grid_concentration
+
+
+def test_grid_concentration_tells_spread_points_from_crowded_ones():
+    rng = np.random.default_rng(0)
+    spread = rng.uniform(-4, 4, (20_000, 3))
+    # even cells would hold half the points in half of them; the cube's boundary cells are partly empty
+    assert 0.25 < grid_concentration(spread, 2048) <= 0.5
+    shell = rng.normal(size=(2_000, 3))
+    shell *= 5 / np.linalg.norm(shell, axis=1, keepdims=True)  # a backdrop dome around ...
+    crowd = np.r_[rng.normal(scale=0.2, size=(18_000, 3)), shell]  # ... one small object
+    assert grid_concentration(crowd, 2048) < CONCENTRATED
+    assert grid_concentration(np.zeros((0, 3)), 2048) == 0.5  # nothing to place: the grid
+
+
+def test_choose_layout_needs_every_scene_concentrated():
+    assert choose_layout([0.004, 0.01]) == "adaptive"
+    assert choose_layout([0.004, 0.28]) == "grid"  # a mixed set keeps the grid
+    assert choose_layout([CONCENTRATED]) == "grid"
+    assert choose_layout([]) == "grid"
+
+
+def test_encoder_means_are_the_gaussians_the_encoder_gets():
+    """The measured means are the rows prepare_scene encodes: the opacity filter, then its seeded subsample."""
+    from stages import synth
+    from stages.nets.config import preset
+    from stages.nets.model import prepare_scene
+
+    g = synth.build(synth.preset("tiny", kind="object", num_gaussians=6000))[0].gaussians
+    cfg = preset("cpu").with_(num_gaussians=3000, num_points=300)
+    keep = np.isfinite(g.means_N3).all(1) & (g.opacities_N >= cfg.min_opacity)
+    assert keep.sum() > cfg.num_gaussians  # so the subsample is exercised
+    m = encoder_means(g, cfg, seed=3)
+    assert m.shape == (cfg.num_gaussians, 3)
+    np.testing.assert_array_equal(m, prepare_scene(g.subset(keep), cfg, seed=3).pyramid.points[0])
+
+
+@pytest.fixture(scope="module")
+def tiny_object(tmp_path_factory):
+    """An orbit object with enough Gaussians to crowd a 2,048-cell grid (the tiny preset's 4,000 do not)."""
+    from stages import synth
+
+    out = tmp_path_factory.mktemp("tiny_object")
+    synth.run(synth.preset("tiny", kind="object", num_gaussians=20_000), out)
+    return out
+
+
+def test_cli_train_takes_the_adaptive_layout_on_an_object_and_the_grid_in_a_room(tiny_object, tiny_synth, tmp_path):
+    """With no --set point_layout a new run measures its scene and says so; the object gets the adaptive layout
+    and the start of that layout (the shipped object model), the room the grid and the default model; --set
+    overrides without measuring; --resume keeps the folder's layout."""
+    from typer.testing import CliRunner
+
+    from gsvisloc_cli.app import app
+    from gsvisloc_cli.weights import shipped_model
+    from stages.artifacts import sha256_file
+
+    def run(scene, name, *flags):
+        r = CliRunner().invoke(app, ["train", "--scenes", str(scene), "-o", str(tmp_path / name), "--image-size",
+                                     "160x120", "--minutes", "0", *flags])
+        assert r.exit_code == 0, r.output
+        meta = json.loads((tmp_path / name / "last.json").read_text())
+        return r.output, meta["model"].get("point_layout", "grid"), meta["train"]["config"]["init_from"]
+
+    out, layout, init = run(tiny_object, "obj")
+    assert layout == "adaptive" and "point layout: adaptive (half the Gaussians lie in" in out
+    assert init == sha256_file(shipped_model("object")) and "starting from the shipped object model" in out
+    out, layout, init = run(tiny_synth, "room")
+    assert layout == "grid" and "point layout: grid" in out
+    assert init == sha256_file(shipped_model("default")) and "starting from the shipped default model" in out
+    out, layout, init = run(tiny_object, "told", "--set", "point_layout=grid")
+    assert layout == "grid" and "point layout" not in out and init == sha256_file(shipped_model("default"))
+    out, layout, init = run(tiny_object, "none", "--init-from", "none")
+    assert layout == "adaptive" and init is None  # random weights, the measured layout still
+    out, layout, init = run(tiny_object, "obj", "--resume", "--minutes", "0.05")
+    assert layout == "adaptive" and "point layout" not in out and init == sha256_file(shipped_model("object"))
