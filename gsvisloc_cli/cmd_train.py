@@ -248,7 +248,7 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
     ``auto`` starts from the first shipped start (``AUTO_STARTS``: the default room model, then the object
     model where it is shipped) whose architecture the run's model (the preset with the --set model keys, the
     point layout included, and the ablation switches) has: the default model was measured ahead of random
-    weights at equal steps on every new room tried (EXPERIMENTS.md). A resumed run keeps what its folder
+    weights at equal steps on every new room tried, the object model on a new object (EXPERIMENTS.md). A resumed run keeps what its folder
     recorded (``recorded``: the training config in its last.json; its checkpoint replaces the weights anyway),
     so that folders made before auto existed, or with --init-from none, resume unchanged. Each checkpoint file
     is hashed once here."""
