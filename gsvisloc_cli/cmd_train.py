@@ -99,21 +99,27 @@ def train_cmd(
     train_set, model_set = _parse_settings(settings or [])
     ablate = {k: v for k, v in (("scene_encoder", scene_encoder), ("align", False if no_align else None),
                                 ("fine_level", False if coarse_only else None)) if v is not None}
+    # the architecture follows the ablation switches and the same keys given as --set training settings
+    arch = {**ablate, **{k: train_set[k] for k in ("scene_encoder", "align", "fine_level") if k in train_set}}
     # what a resumed folder recorded (read once: the layout, the start and the frozen stage follow it)
     saved = json.loads((output / "last.json").read_text()) if resume and (output / "last.json").is_file() else None
     recorded = saved["train"]["config"] if saved is not None else None
     if (output / "last.safetensors").exists() and not resume:
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
-    layout_note = _auto_layout(preset, model_set, ablate, init_from, scenes, saved)
-    init_path, init_digest, note = _resolve_init(init_from, preset, model_set, ablate, backbone_weights, recorded)
-    cfg = TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
-                                 image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
-                                 schedule=schedule, augment=augment, minutes=minutes, steps=steps, **ablate,
-                                 init_from=init_digest)
     if recorded is not None and "freeze_scene_stage0" not in train_set:
         # a folder made before the setting's auto default (or without it) resumes with what it recorded
         train_set["freeze_scene_stage0"] = recorded.get("freeze_scene_stage0", False)
-    cfg = cfg.with_(**train_set)
+
+    def train_config(init_digest: str | None) -> TrainConfig:
+        return TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
+                                      image_height=h, fine=fine, seed=seed, freeze_image_encoder=freeze_image_encoder,
+                                      schedule=schedule, augment=augment, minutes=minutes, steps=steps, **ablate,
+                                      init_from=init_digest).with_(**train_set)
+
+    train_config(None)  # the training settings' own checks come before any scene is read
+    layout_note = _auto_layout(preset, model_set, init_from, scenes, saved)
+    init_path, init_digest, note = _resolve_init(init_from, preset, model_set, arch, backbone_weights, recorded)
+    cfg = train_config(init_digest)
     model_config = _model_config(preset, model_set, init_path)
     rank, world = init_distributed(resolve_device(device))
     quiet = quiet or rank != 0  # under torchrun only rank 0 talks
@@ -213,14 +219,12 @@ def _model_config(preset: str, model_set: dict, init_path: Path | None):
         raise InputError(f"--set: {e}") from None
 
 
-def _auto_layout(preset: str, model_set: dict, ablate: dict, init_from: str, scenes: list[Path],
-                 saved: dict | None) -> str | None:
+def _auto_layout(preset: str, model_set: dict, init_from: str, scenes: list[Path], saved: dict | None) -> str | None:
     """The cpu recipe's point layout when the run is not told one (``--set point_layout``) and does not start
     from a named model (whose layout it takes): a new run measures its training scenes (stages/training/layout.py:
-    an object-centric scene gets the adaptive layout, a room the grid), a resumed one keeps its folder's. Sets
-    ``model_set["point_layout"]``; -> the line to print, or None."""
-    if preset != "cpu" or "point_layout" in model_set or init_from not in ("auto", "none") \
-            or ablate.get("scene_encoder", "kpconv") != "kpconv":
+    an object-centric scene gets the adaptive layout, a room the grid; ~0.5-1 s a scene, before the run's clock
+    starts), a resumed one keeps its folder's. Sets ``model_set["point_layout"]``; -> the line to print, or None."""
+    if preset != "cpu" or "point_layout" in model_set or init_from not in ("auto", "none"):
         return None
     if saved is not None:
         model_set["point_layout"] = saved["model"].get("point_layout", "grid")
@@ -248,10 +252,10 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
     ``auto`` starts from the first shipped start (``AUTO_STARTS``: the default room model, then the object
     model where it is shipped) whose architecture the run's model (the preset with the --set model keys, the
     point layout included, and the ablation switches) has: the default model was measured ahead of random
-    weights at equal steps on every new room tried, the object model on a new object (EXPERIMENTS.md). A resumed run keeps what its folder
-    recorded (``recorded``: the training config in its last.json; its checkpoint replaces the weights anyway),
-    so that folders made before auto existed, or with --init-from none, resume unchanged. Each checkpoint file
-    is hashed once here."""
+    weights at equal steps on every new room tried, the object model on a new object (EXPERIMENTS.md). A
+    resumed run keeps what its folder recorded (``recorded``: the training config in its last.json; its
+    checkpoint replaces the weights anyway), so that folders made before auto existed, or with --init-from none,
+    resume unchanged. Each checkpoint file is hashed once here."""
     if value == "none":
         return None, None, None
     if value != "auto":
@@ -273,7 +277,7 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
         return None, digest, None
     scratch = "random initialisation (--init-from auto): "
     if not starts:
-        return None, None, scratch + "the shipped default model is missing"
+        return None, None, scratch + "no shipped start model is installed"
     if backbone_weights:
         return None, None, scratch + "--backbone-weights given"
     try:
@@ -297,11 +301,14 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
 
 def _init_path(value: str) -> Path:
     """``--init-from``: a checkpoint path, or the name of a model in the shipped weights folder (``default``,
-    ``object``, ``demo_room``) when no such file exists."""
+    ``object``, ``demo_room``) when it names no checkpoint (a folder called ``object`` without a model in it does
+    not hide the shipped model)."""
+    from stages.nets.weights import checkpoint_paths
+
     from .weights import shipped_model
 
     p = Path(value)
-    shipped = None if p.exists() or p.name != value else shipped_model(value)
+    shipped = None if checkpoint_paths(p)[0].is_file() or p.name != value else shipped_model(value)
     return shipped or p
 
 

@@ -49,7 +49,7 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
 
     model_set = {**settings[1], **({} if gaussians is None else dict(num_gaussians=gaussians))}
     ablate = {k: settings[0][k] for k in ("scene_encoder", "align", "fine_level") if k in settings[0]}
-    layout = _auto_layout("cpu", model_set, ablate, "auto", [Path(scene)], None)
+    layout = _auto_layout("cpu", model_set, "auto", [Path(scene)], None)
     if layout:
         print(f"({settings}: {layout})", file=sys.stderr)
     init_path, digest, note = _resolve_init("auto", "cpu", model_set, ablate, None, None)

@@ -3,8 +3,8 @@
 # dev room (synth seed 7, given as scene.ply + sparse/0 + images, every 8th view held out), trained by the
 # default recipe from random weights (--init-from none: it cannot start from itself) for MINUTES (default 30),
 # packaged under the name `default` with the near-peak read-out: the start of every `gsvisloc train` run
-# (--init-from auto). Fine-tuning it beat training from scratch on rooms it never saw,
-# where the cross-scene model of the first design (scripts/cross_model.sh) did not (EXPERIMENTS.md); no
+# under the grid layout, i.e. of a room (--init-from auto). Fine-tuning it beat training from scratch on rooms
+# it never saw, where the cross-scene model of the first design (scripts/cross_model.sh) did not (EXPERIMENTS.md); no
 # cross-scene model of the current design has been trained yet. Not the demo room, so that `gsvisloc demo
 # --cross-scene` shows it on a room it never saw.
 #   bash scripts/default_model.sh WORK_DIR [MINUTES]

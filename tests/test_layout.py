@@ -1,5 +1,6 @@
 """The point layout a new cpu-recipe run takes by itself (stages/training/layout.py, cmd_train._auto_layout)."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -52,31 +53,60 @@ def tiny_object(tmp_path_factory):
 
 
 def test_cli_train_takes_the_adaptive_layout_on_an_object_and_the_grid_in_a_room(tiny_object, tiny_synth, tmp_path):
-    """With no --set point_layout a new run measures its scene and says so; the object gets the adaptive layout
-    and the start of that layout (the shipped object model), the room the grid and the default model; --set
-    overrides without measuring; --resume keeps the folder's layout."""
+    """With no --set point_layout a new run measures its scenes and says so; the object gets the adaptive layout
+    and the start of that layout (the shipped object model), the room the grid and the default model, a mixed set
+    the grid; --set, or a start named by --init-from, decides without measuring; --resume keeps the folder's
+    layout; the ablation switches are measured too."""
     from typer.testing import CliRunner
 
     from gsvisloc_cli.app import app
     from gsvisloc_cli.weights import shipped_model
     from stages.artifacts import sha256_file
 
-    def run(scene, name, *flags):
-        r = CliRunner().invoke(app, ["train", "--scenes", str(scene), "-o", str(tmp_path / name), "--image-size",
-                                     "160x120", "--minutes", "0", *flags])
-        assert r.exit_code == 0, r.output
+    obj_start, room_start = sha256_file(shipped_model("object")), sha256_file(shipped_model("default"))
+
+    def run(scenes, name, *flags, code=0):
+        r = CliRunner().invoke(app, ["train", *[x for s in scenes for x in ("--scenes", str(s))], "-o",
+                                     str(tmp_path / name), "--image-size", "160x120", "--minutes", "0", *flags])
+        assert r.exit_code == code, r.output
+        if code:
+            return r.output, None, None
         meta = json.loads((tmp_path / name / "last.json").read_text())
         return r.output, meta["model"].get("point_layout", "grid"), meta["train"]["config"]["init_from"]
 
-    out, layout, init = run(tiny_object, "obj")
+    out, layout, init = run([tiny_object], "obj")
     assert layout == "adaptive" and "point layout: adaptive (half the Gaussians lie in" in out
-    assert init == sha256_file(shipped_model("object")) and "starting from the shipped object model" in out
-    out, layout, init = run(tiny_synth, "room")
+    assert init == obj_start and "starting from the shipped object model" in out
+    out, _, _ = run([tiny_object], "obj", code=2)  # a folder that holds a run is refused before any measuring
+    assert "holds a run already" in out and "point layout" not in out
+    out, layout, init = run([tiny_synth], "room")
     assert layout == "grid" and "point layout: grid" in out
-    assert init == sha256_file(shipped_model("default")) and "starting from the shipped default model" in out
-    out, layout, init = run(tiny_object, "told", "--set", "point_layout=grid")
-    assert layout == "grid" and "point layout" not in out and init == sha256_file(shipped_model("default"))
-    out, layout, init = run(tiny_object, "none", "--init-from", "none")
+    assert init == room_start and "starting from the shipped default model" in out
+    out, layout, init = run([tiny_object, tiny_synth], "mixed", "--mode", "multi")
+    assert layout == "grid" and init == room_start and " % of a uniform grid's cells" in out
+    out, layout, init = run([tiny_object], "told", "--set", "point_layout=grid")
+    assert layout == "grid" and "point layout" not in out and init == room_start
+    out, layout, init = run([tiny_object], "named", "--init-from", "default")  # the start's own layout
+    assert layout == "grid" and "point layout" not in out and init == room_start
+    out, layout, init = run([tiny_synth], "named_obj", "--init-from", "object")
+    assert layout == "adaptive" and "point layout" not in out and init == obj_start
+    out, layout, init = run([tiny_object], "none", "--init-from", "none")
     assert layout == "adaptive" and init is None  # random weights, the measured layout still
-    out, layout, init = run(tiny_object, "obj", "--resume", "--minutes", "0.05")
-    assert layout == "adaptive" and "point layout" not in out and init == sha256_file(shipped_model("object"))
+    out, layout, init = run([tiny_object], "linear", "--scene-encoder", "linear")  # its points follow the layout
+    assert layout == "adaptive" and init is None and "point layout: adaptive" in out
+    out, layout, init = run([tiny_object], "obj", "--resume", "--minutes", "0.05")
+    assert layout == "adaptive" and "point layout" not in out and init == obj_start
+    out, layout, init = run([tiny_object], "told", "--resume", "--minutes", "0.05")  # not measured again (adaptive)
+    assert layout == "grid" and "point layout" not in out and init == room_start
+
+
+def test_init_from_a_shipped_name_is_not_hidden_by_a_folder_of_that_name(tmp_path, monkeypatch):
+    from gsvisloc_cli.cmd_train import _init_path
+    from gsvisloc_cli.weights import shipped_model
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "object").mkdir()
+    assert _init_path("object") == shipped_model("object")
+    ckpt = tmp_path / "object" / "model.safetensors"  # a folder that holds a model is that model
+    ckpt.write_bytes(b"")
+    assert _init_path("object") == Path("object")

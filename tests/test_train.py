@@ -615,7 +615,11 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
            "(attn_pairs)" in out
     out, init, drift = run("layout", "--set", "point_layout=adaptive")  # auto: the start of that layout
     assert init == sha256_file(shipped_model("object")) and "starting from the shipped object model" in out
-    assert drift > 0.05  # the object model's weights, not the default's
+    assert drift > 0.05  # not the default's weights ...
+    obj = load_file(str(shipped_model("object")))
+    ran = load_file(str(tmp_path / "layout" / "last.safetensors"))
+    assert max((ran[k].float() - obj[k].float()).abs().max().item() for k in obj
+               if obj[k].is_floating_point() and "running_" not in k) < 1e-3  # ... but the object model's
     out, init, drift = run("layout_arch", "--set", "point_layout=adaptive", "--set", "attn_pairs=2")
     assert init is None and "differs from the shipped object's (attn_pairs)" in out  # named after the nearest
     out, init, drift = run("layout_ft", "--set", "point_layout=adaptive", "--init-from", "default")

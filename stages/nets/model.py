@@ -135,12 +135,17 @@ def sample_gaussians(pyramid: Pyramid) -> np.ndarray:
     return np.unique(idx)
 
 
+def subsample_rows(n: int, count: int, seed: int = 0) -> np.ndarray | None:
+    """Rows (ascending) of the seeded uniform subsample of ``count`` of ``n`` items, or None to keep them all."""
+    return np.sort(np.random.default_rng(seed).choice(n, count, replace=False)) if n > count else None
+
+
 def prepare_scene(g: Gaussians, cfg: ModelConfig, seed: int = 0) -> SceneInput:
     """Subsample to cfg.num_gaussians (seeded), then build the encoder's points for about cfg.num_points final
     ones: voxel sizes of a uniform grid (point_layout "grid") or octree leaves that follow the Gaussians
     ("adaptive"; their median sizes stand for the stage's voxel in the scale features and the GT tolerance)."""
-    if len(g) > cfg.num_gaussians:
-        rows = np.sort(np.random.default_rng(seed).choice(len(g), cfg.num_gaussians, replace=False))
+    rows = subsample_rows(len(g), cfg.num_gaussians, seed)
+    if rows is not None:
         g = g.subset(rows)
     if cfg.point_layout == "adaptive":
         pyr = build_adaptive_pyramid(g.means_N3, 3, cfg.num_points, cfg.conv_radius, list(cfg.max_neighbors))

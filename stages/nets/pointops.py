@@ -45,6 +45,11 @@ def count_voxels(points_N3: np.ndarray, voxel: float) -> int:
     return len(np.unique(_voxel_keys(points_N3, voxel)))
 
 
+def voxel_counts(points_N3: np.ndarray, voxel: float) -> np.ndarray:
+    """How many points each occupied voxel of size ``voxel`` holds."""
+    return np.unique(_voxel_keys(points_N3, voxel), return_counts=True)[1]
+
+
 def voxel_for_count(points_N3: np.ndarray, target: int, iters: int = 18) -> float:
     """The voxel size whose grid subsample of ``points_N3`` has about ``target`` points (bisection on log size).
 

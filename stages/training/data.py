@@ -35,14 +35,19 @@ class TrainScene:
     prepared: dict = field(default_factory=dict)  # epoch -> SceneInput
 
 
+def encoder_rows(g, min_opacity: float) -> np.ndarray:
+    """(N,) bool: the Gaussians the encoder is given, those at the model's opacity threshold (as prep-gs keeps for
+    inference) with finite means."""
+    return np.isfinite(g.means_N3).all(1) & (g.opacities_N >= min_opacity)
+
+
 def load_train_scene(data, min_opacity: float) -> TrainScene:
     """The scene's Gaussians filtered at the model's opacity threshold (as prep-gs does for inference)."""
     from ..gaussians import load_gaussians
 
     g = load_gaussians(data.ply)
-    keep = np.isfinite(g.means_N3).all(1) & (g.opacities_N >= min_opacity)
     need_full = any(v.depth_path is None for v in data.train)
-    return TrainScene(data, g.subset(keep), g if need_full else None)
+    return TrainScene(data, g.subset(encoder_rows(g, min_opacity)), g if need_full else None)
 
 
 def depth_cache_path(run_dir: Path, s: TrainScene, view) -> Path:
