@@ -117,13 +117,12 @@ def train_cmd(
                                       init_from=init_digest).with_(**train_set)
 
     train_config(None)  # the training settings' own checks come before any scene is read
-    layout_note = _auto_layout(preset, model_set, init_from, scenes, saved)
-    init_path, init_digest, note = _resolve_init(init_from, preset, model_set, arch, backbone_weights, recorded)
+    model_config, init_path, init_digest, lines = resolve_model(preset, model_set, arch, init_from, scenes, saved,
+                                                                backbone_weights)
     cfg = train_config(init_digest)
-    model_config = _model_config(preset, model_set, init_path)
     rank, world = init_distributed(resolve_device(device))
     quiet = quiet or rank != 0  # under torchrun only rank 0 talks
-    for line in (layout_note, note):
+    for line in lines:
         if line and not quiet:
             err.print(line, soft_wrap=True)
     with warnings.catch_warnings(record=True) as caught:
@@ -219,7 +218,27 @@ def _model_config(preset: str, model_set: dict, init_path: Path | None):
         raise InputError(f"--set: {e}") from None
 
 
-def _auto_layout(preset: str, model_set: dict, init_from: str, scenes: list[Path], saved: dict | None) -> str | None:
+def resolve_model(preset: str, model_set: dict, arch: dict, init_from: str, scenes: list[Path], saved: dict | None,
+                  backbone_weights: str | None) -> tuple:
+    """What a run trains: -> (its ModelConfig or None for the preset's, the checkpoint it starts from or None, the
+    sha256 it records, the lines to print). The point layout first (it may set ``model_set["point_layout"]``), then
+    the start of that architecture. ``arch``: the ablation switches; ``saved``: a resumed folder's last.json."""
+    from stages.nets.config import preset as model_preset
+
+    try:
+        run_model = model_preset(preset).with_(**model_set, **arch)
+    except (TypeError, ValueError):
+        run_model = None  # a bad --set: _model_config says what is wrong
+    layout_note = _auto_layout(preset, model_set, run_model, init_from, scenes, saved)
+    if run_model is not None and "point_layout" in model_set:
+        run_model = run_model.with_(point_layout=model_set["point_layout"])
+    recorded = saved["train"]["config"] if saved is not None else None
+    init_path, digest, note = _resolve_init(init_from, run_model, backbone_weights, recorded)
+    return _model_config(preset, model_set, init_path), init_path, digest, [layout_note, note]
+
+
+def _auto_layout(preset: str, model_set: dict, run_model, init_from: str, scenes: list[Path],
+                 saved: dict | None) -> str | None:
     """The cpu recipe's point layout when the run is not told one (``--set point_layout``) and does not start
     from a named model (whose layout it takes): a new run measures its training scenes (stages/training/layout.py:
     an object-centric scene gets the adaptive layout, a room the grid; ~0.5-1 s a scene, before the run's clock
@@ -229,14 +248,11 @@ def _auto_layout(preset: str, model_set: dict, init_from: str, scenes: list[Path
     if saved is not None:
         model_set["point_layout"] = saved["model"].get("point_layout", "grid")
         return None
-    from stages.nets.config import preset as model_preset
+    if run_model is None:
+        return None  # a bad --set: the run's own check says what is wrong
     from stages.training.layout import CONCENTRATED, scene_layout
 
-    try:
-        mcfg = model_preset(preset).with_(**model_set)
-    except (TypeError, ValueError):
-        return None  # a bad --set: the run's own check says what is wrong
-    layout, shares = scene_layout(scenes, mcfg)
+    layout, shares = scene_layout(scenes, run_model)
     model_set["point_layout"] = layout
     share = " / ".join(f"{100 * s:.1f}" for s in shares) if len(shares) <= 4 else \
         f"{100 * min(shares):.1f}-{100 * max(shares):.1f}"
@@ -245,13 +261,13 @@ def _auto_layout(preset: str, model_set: dict, init_from: str, scenes: list[Path
             f"--set point_layout={'grid' if layout == 'adaptive' else 'adaptive'} overrides)")
 
 
-def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbone_weights: str | None,
+def _resolve_init(value: str, run_model, backbone_weights: str | None,
                   recorded: dict | None) -> tuple[Path | None, str | None, str | None]:
     """``--init-from`` -> (checkpoint to start from or None, the sha256 the run records, a line to print).
 
     ``auto`` starts from the first shipped start (``AUTO_STARTS``: the default room model, then the object
-    model where it is shipped) whose architecture the run's model (the preset with the --set model keys, the
-    point layout included, and the ablation switches) has: the default model was measured ahead of random
+    model where it is shipped) whose architecture the run's model (``run_model``: the preset with the --set model
+    keys, the point layout included, and the ablation switches; None for a bad --set) has: the default model was measured ahead of random
     weights at equal steps on every new room tried, the object model on a new object (EXPERIMENTS.md). A
     resumed run keeps what its folder recorded (``recorded``: the training config in its last.json; its
     checkpoint replaces the weights anyway), so that folders made before auto existed, or with --init-from none,
@@ -262,7 +278,6 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
         path = _init_path(value)
         return path, _sha256(path), None
     from stages.nets.config import ModelConfig
-    from stages.nets.config import preset as model_preset
     from stages.nets.weights import read_model_json
     from stages.training.checkpoint import architecture_diff
 
@@ -280,9 +295,7 @@ def _resolve_init(value: str, preset: str, model_set: dict, ablate: dict, backbo
         return None, None, scratch + "no shipped start model is installed"
     if backbone_weights:
         return None, None, scratch + "--backbone-weights given"
-    try:
-        run_model = model_preset(preset).with_(**model_set, **ablate)
-    except (TypeError, ValueError):
+    if run_model is None:
         return None, None, None  # a bad --set: the run's own check below says what is wrong
     nearest = None
     for name, path in starts:

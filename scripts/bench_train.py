@@ -43,19 +43,16 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
     resolves from the start (the frozen first KPConv stage) is what is timed."""
     from pathlib import Path
 
-    from gsvisloc_cli.cmd_train import _auto_layout, _model_config, _resolve_init
+    from gsvisloc_cli.cmd_train import resolve_model
     from stages.training.config import TrainConfig
     from stages.training.loop import Trainer
 
     model_set = {**settings[1], **({} if gaussians is None else dict(num_gaussians=gaussians))}
     ablate = {k: settings[0][k] for k in ("scene_encoder", "align", "fine_level") if k in settings[0]}
-    layout = _auto_layout("cpu", model_set, "auto", [Path(scene)], None)
-    if layout:
-        print(f"({settings}: {layout})", file=sys.stderr)
-    init_path, digest, note = _resolve_init("auto", "cpu", model_set, ablate, None, None)
-    if note and init_path is None:
-        print(f"({settings}: {note})", file=sys.stderr)
-    mcfg = _model_config("cpu", model_set, init_path)
+    mcfg, init_path, digest, lines = resolve_model("cpu", model_set, ablate, "auto", [Path(scene)], None, None)
+    for line in lines:
+        if line and (init_path is None or line.startswith("point layout")):
+            print(f"({settings}: {line})", file=sys.stderr)
     cfg = TrainConfig.for_preset("cpu", minutes=30, init_from=digest, **settings[0])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
