@@ -4,6 +4,7 @@
     python3 scripts/diagnose_matcher.py RUN/last.safetensors --scene room101 [--views 10] [--json out.json]
 
 For each test view (evenly spaced, at most --views), with the ground-truth pose and a depth render:
+- the visible scene points and the number of coarse cells they fall in (several points to a cell compete for it);
 - fine level on ground-truth cells: median error of the fine expectation against the projected point, beside
   the error of the plain cell centre, and the median heatmap variance (per axis; a uniform 8 px cell is 5.3);
 - coarse level: of the mutual nearest neighbours at theta = 0 and at the model's theta_c, the share in the exact
@@ -94,7 +95,8 @@ def run() -> None:
             x = _to_tensor(read_rgb(v.image_path), W, H, "cpu")  # as match prepares a query
             aimg, pts, fine, wcc = net.align(x, Q, F, torch.as_tensor(sc.centre_3), sc.extent)
             conf = net.coarse.confidence(aimg, pts)
-            r = {"view": v.name, "num_gt": int(len(gt.j_ids))}
+            # visible points and the cells they fall in: several points per cell compete for it in the MNN
+            r = {"view": v.name, "num_gt": int(len(gt.j_ids)), "gt_cells": int(len(np.unique(gt.i_ids)))}
             # fine level at ground-truth cells
             bi = torch.zeros(len(gt.i_ids), dtype=torch.long)
             gi, gj = torch.as_tensor(gt.i_ids), torch.as_tensor(gt.j_ids)
@@ -175,14 +177,14 @@ def run() -> None:
                     pose_errors(res.cam_from_world, v.cam_from_world) if res.success else (np.inf, np.inf))
             r["oracle_counts"] = {k: int(len(kj)) for k, (_, kj) in oracle.items()}
             rows.append(r)
-            print(f"{v.name}: gt {r['num_gt']}, fine {r['fine_err_px']:.2f} px (centre {r['centre_err_px']:.2f}), "
+            print(f"{v.name}: gt {r['num_gt']} in {r['gt_cells']} cells, fine {r['fine_err_px']:.2f} px (centre {r['centre_err_px']:.2f}), "
                   f"var {r['fine_var_px2']:.1f}; MNN@0 {r['th0']['matches']} ({100 * r['th0']['exact']:.0f}% exact, "
                   f"{100 * r['th0']['within1']:.0f}% <=1), MNN@{th_model:g} {r['model']['matches']} "
                   f"({100 * r['model']['exact']:.0f}% exact, {100 * r['model']['within1']:.0f}% <=1)", flush=True)
     med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
     summary = {"model": str(a.model), "scene": str(a.scene), "threshold": th_model, "views": len(rows),
                "fine_err_px": med("fine_err_px"), "centre_err_px": med("centre_err_px"),
-               "fine_var_px2": med("fine_var_px2")}
+               "fine_var_px2": med("fine_var_px2"), "num_gt": med("num_gt"), "gt_cells": med("gt_cells")}
     for name in ("th0", "model"):
         summary[name] = {k: float(np.mean([r[name][k] for r in rows]))
                          for k in ("matches", "exact", "within1", "within2px", "within4px")}

@@ -148,3 +148,48 @@ def test_gt_from_transforms_json():
         M = gt[fr["file_path"]]
         assert np.allclose(-M[:, :3].T @ M[:, 3], c2w[:3, 3])  # same camera centre
         assert np.allclose(M[:, :3].T[:, 2], -c2w[:3, 2])  # OpenCV +z is OpenGL -z
+
+
+def test_pnp_anatomy_script_measures_matches_against_truth(tmp_path, rng):
+    """scripts/pnp_anatomy.py on matches whose errors are known: 60 % within 1 px, 40 % 20-40 px off and scored
+    lower; the shares, the score's AUC and the oracle PnP follow from that construction."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("pnp_anatomy", Path(__file__).resolve().parents[1] / "scripts" / "pnp_anatomy.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    pos, neg = rng.normal(1, 1, 50), rng.normal(0, 1, 70)
+    assert mod.auc(pos, neg) == pytest.approx(np.mean(pos[:, None] > neg[None, :]))
+    assert mod.auc(np.ones(3), np.ones(4)) == 0.5
+    cam = parse_camera(CAM)
+    gts, queries = {}, {}
+    for q in range(3):
+        gt = rigid_from_wxyz_t(np.r_[1.0, rng.normal(0, 0.05, 3)], rng.normal(0, 0.2, 3))
+        uv0 = rng.uniform([20, 20], [620, 460], (400, 2))
+        M = gt.matrix()
+        X = (np.c_[cam.cam_from_img(uv0), np.ones(400)] * rng.uniform(2, 5, (400, 1)) - M[:, 3]) @ M[:, :3]
+        kp = uv0 + rng.uniform(-0.7, 0.7, uv0.shape)
+        wrong = np.arange(400) >= 240
+        ang = rng.uniform(0, 2 * np.pi, wrong.sum())
+        kp[wrong] += rng.uniform(20, 40, wrong.sum())[:, None] * np.c_[np.cos(ang), np.sin(ang)]
+        queries[f"q{q}.png"] = (kp, X, cam)
+        gts[f"q{q}.png"] = gt
+    with BatchWriter(tmp_path / "matches.h5", "matches", config={}, inputs={}, scene_id="s", model_id="m") as w:
+        for name, (kp, X, c) in queries.items():
+            score = np.where(np.arange(len(kp)) >= 240, 0.1, 0.9).astype(np.float32)
+            w.add(name, {"keypoints": kp.astype(np.float32), "points3D": X.astype(np.float32), "scores": score},
+                  {"camera": camera_to_text(c)})
+    pnp.run(pnp.PnPConfig(), tmp_path / "matches.h5", tmp_path / "poses.h5")
+    gt_txt = tmp_path / "gt.txt"
+    gt_txt.write_text("".join(f"{n} {' '.join(map(str, r.rotation.quat[[3, 0, 1, 2]]))} {' '.join(map(str, r.translation))}\n"
+                              for n, r in gts.items()))
+    res = mod.analyse(tmp_path, gt_txt, correct_px=8.0)
+    assert res["queries"] == 3 and res["threshold_px"] == pnp.DEFAULT_MAX_ERROR
+    assert res["correct_share_all"] == pytest.approx(0.6, abs=1e-6)
+    assert res["error_share_all"][0] == pytest.approx(0.6, abs=1e-6)  # every correct one within 2 px
+    assert sum(res["error_share_all"][4:6]) == pytest.approx(0.4, abs=1e-6)  # the rest 16-64 px
+    assert res["correct_share_inliers"] > 0.99 and res["score_auc"] == 1.0
+    assert res["median_inlier_shift_px"] < 0.5
+    for key in ("all", "correct", "score_top_half", "correct_in_top_half"):
+        assert res["pnp"][key]["recall_5cm_5deg"] == 1.0 and res["pnp"][key]["queries"] == 3

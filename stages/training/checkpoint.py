@@ -12,10 +12,10 @@ from .config import TrainConfig, trajectory
 # still fine-tunes or resumes (its value is replaced by the run's)
 INFERENCE_ONLY = ("threshold", "image_width", "image_height", "fine_readout")
 # settings of what the scene encoder is given, not of any weight (each KPConv point has its own radius, so the
-# kernels mean the same under either layout): ``--init-from CKPT`` fine-tunes a model trained with one under
-# another; ``--init-from auto`` takes the shipped start of the run's own layout (the shipped grid model fine-tuned
-# under the adaptive layout was behind the grid on a room, EXPERIMENTS.md)
-INPUT_ONLY = ("point_layout",)
+# kernels mean the same under either layout, and the voxel sizes follow the point count): ``--init-from CKPT``
+# fine-tunes a model trained with one under another; ``--init-from auto`` takes the shipped start of the run's own
+# inputs (the shipped grid model fine-tuned under the adaptive layout was behind the grid on a room, EXPERIMENTS.md)
+INPUT_ONLY = ("point_layout", "num_points", "num_gaussians")
 # settings of how the coarse scores are scaled, not of any weight: a run fine-tunes from a model trained under
 # another value (``--init-from auto`` included) and takes its own
 SCORE_ONLY = ("temperature",)

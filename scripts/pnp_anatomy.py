@@ -1,0 +1,142 @@
+#!/usr/bin/env python3
+"""What holds a PnP pose back: a localize output's matches and PnP poses measured against the ground truth.
+
+    python3 scripts/pnp_anatomy.py RUN_OUT --gt SCENE/gt_test.txt [--correct-px 8] [--json out.json]
+
+RUN_OUT is a folder with ``matches.h5`` and ``poses.h5`` (``gsvisloc localize -o RUN_OUT``, or a learning curve's
+``stepN`` folder). Under each query's true pose (its camera model, distortion included) it reports:
+
+- the matches' reprojection errors (the share in 0-2, 2-4, 4-8, 8-16, 16-32, 32-64, > 64 px), for all the
+  matches and for PnP's inliers;
+- how well the coarse score tells correct matches (within ``--correct-px``) from the rest (ROC AUC);
+- the pose PnP gives on oracle subsets: only the correct matches, the score's top half, the correct matches of
+  the score's top half, and all matches again (the same RANSAC settings as ``gsvisloc pnp``, one threshold);
+- how far the estimated pose moves the inliers' projections from the true ones (median, px): a pose error that
+  moves them by about a pixel is one the matches cannot pin.
+
+Pose errors as ``gsvisloc evaluate`` counts them (centre distance in scene units, printed as cm of a metric
+scene, and rotation angle); the recall is within 0.05 scene units and 5 degrees.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+BINS = (0, 2, 4, 8, 16, 32, 64, np.inf)
+
+
+def auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(a positive scores above a negative), ties counted half (Mann-Whitney U / (n_pos n_neg))."""
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    allv = np.concatenate([pos, neg])
+    order = np.argsort(allv, kind="mergesort")
+    ranks = np.empty(len(allv))
+    sv = allv[order]
+    # average ranks of ties
+    _, first, counts = np.unique(sv, return_index=True, return_counts=True)
+    avg = first + (counts - 1) / 2.0 + 1.0
+    ranks[order] = np.repeat(avg, counts)
+    u = ranks[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2.0
+    return float(u / (len(pos) * len(neg)))
+
+
+def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: float | None = None) -> dict:
+    from stages.artifacts import open_h5, query_datasets, query_names
+    from stages.evaluate import load_gt, pose_errors
+    from stages.geometry import parse_camera
+    from stages.geometry.cameras import project
+    from stages.pnp import DEFAULT_MAX_ERROR, PnPConfig, auto_max_error, read_results, solve
+
+    gt = load_gt(gt_path)
+    poses = read_results(run_out / "poses.h5")
+    errs_all, errs_inl, aucs, shifts = [], [], [], []
+    subsets = ("all", "correct", "score_top_half", "correct_in_top_half")
+    pose = {k: [] for k in subsets}
+    threshold = None
+    with open_h5(run_out / "matches.h5", "matches") as f, open_h5(run_out / "poses.h5", "poses") as pf:
+        cfg = json.loads(f.attrs["config"])
+        for name in query_names(f):
+            if name not in gt or name not in poses:
+                continue
+            g = query_datasets(f, name, "matches", run_out / "matches.h5")
+            kp, X, sc = g["keypoints"][...].astype(np.float64), g["points3D"][...].astype(np.float64), g["scores"][...]
+            cam = parse_camera(str(g.attrs["camera"]))
+            if threshold is None:
+                if max_error is not None:
+                    threshold = max_error
+                elif "network_size" in g.attrs and "model" in cfg:
+                    W, H = (int(v) for v in g.attrs["network_size"])
+                    threshold = auto_max_error(cfg["model"], (cam.width / W, cam.height / H))
+                else:
+                    threshold = DEFAULT_MAX_ERROR
+            uv, front = project(cam, gt[name], X)
+            err = np.where(front, np.linalg.norm(uv - kp, axis=1), np.inf)
+            ok = err <= correct_px
+            errs_all.append(err)
+            p = poses[name]
+            est = p["cam_from_world"]
+            inl = query_datasets(pf, name, "poses", run_out / "poses.h5")["inlier_mask"][...].astype(bool)
+            if est is not None and len(inl) == len(err):
+                errs_inl.append(err[inl])
+                uve, _ = project(cam, est, X[inl])
+                d = np.linalg.norm(uve - uv[inl], axis=1)
+                shifts.append(float(np.median(d[np.isfinite(d)])) if np.isfinite(d).any() else float("nan"))
+            aucs.append(auc(sc[ok], sc[~ok]))
+            top = np.zeros(len(sc), bool)
+            top[np.argsort(-sc, kind="stable")[:len(sc) // 2]] = True
+            for key, m in (("all", np.ones(len(sc), bool)), ("correct", ok), ("score_top_half", top),
+                           ("correct_in_top_half", ok & top)):
+                r = solve(kp[m], X[m], cam, PnPConfig(max_error=threshold))
+                pose[key].append(pose_errors(r.cam_from_world, gt[name]) if r.success else (np.inf, 180.0))
+    if not errs_all:
+        raise SystemExit(f"{run_out}: no query of matches.h5 has ground truth in {gt_path}")
+    ea, ei = np.concatenate(errs_all), np.concatenate(errs_inl) if errs_inl else np.zeros(0)
+
+    def hist(e):
+        return [round(float(v), 4) for v in np.histogram(e, BINS)[0] / max(len(e), 1)]
+
+    def summary(rows):
+        a = np.array(rows, float)
+        return {"median_t": float(np.median(a[:, 0])), "median_r_deg": float(np.median(a[:, 1])),
+                "recall_5cm_5deg": float(np.mean((a[:, 0] < 0.05) & (a[:, 1] < 5))), "queries": len(a)}
+
+    return {"queries": len(errs_all), "threshold_px": threshold, "correct_px": correct_px,
+            "bins_px": [str(b) for b in BINS], "error_share_all": hist(ea), "error_share_inliers": hist(ei),
+            "correct_share_all": float(np.mean(ea <= correct_px)),
+            "correct_share_inliers": float(np.mean(ei <= correct_px)) if len(ei) else float("nan"),
+            "score_auc": float(np.nanmean(aucs)), "median_inlier_shift_px": float(np.nanmedian(shifts)) if shifts else float("nan"),
+            "pnp": {k: summary(v) for k, v in pose.items()}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run_out", type=Path, help="a folder with matches.h5 and poses.h5")
+    ap.add_argument("--gt", type=Path, required=True, help="ground truth (hloc poses file, COLMAP model, transforms.json)")
+    ap.add_argument("--correct-px", type=float, default=8.0, help="a match within this many original pixels is correct")
+    ap.add_argument("--max-error", type=float, default=None, help="RANSAC threshold, original px (default: auto, as pnp)")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    res = analyse(a.run_out, a.gt, a.correct_px, a.max_error)
+    print(f"{res['queries']} queries; RANSAC threshold {res['threshold_px']:.1f} px; correct: within {a.correct_px:g} px")
+    print("reprojection error bins (px):  " + "  ".join(f"{lo}-{hi}" for lo, hi in zip(BINS[:-1], BINS[1:])))
+    print("  all matches  " + "  ".join(f"{100 * v:.1f}%" for v in res["error_share_all"]))
+    print("  PnP inliers  " + "  ".join(f"{100 * v:.1f}%" for v in res["error_share_inliers"]))
+    print(f"correct: {100 * res['correct_share_all']:.1f}% of matches, {100 * res['correct_share_inliers']:.1f}% of inliers; "
+          f"score ROC AUC {res['score_auc']:.3f}")
+    print(f"the estimated pose moves the inliers' projections by {res['median_inlier_shift_px']:.2f} px (median)")
+    for k, s in res["pnp"].items():
+        print(f"  PnP on {k:<20} median {100 * s['median_t']:.2f} cm / {s['median_r_deg']:.2f} deg, "
+              f"{100 * s['recall_5cm_5deg']:.0f}% within 5 cm/5 deg")
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
