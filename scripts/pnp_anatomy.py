@@ -6,9 +6,10 @@
 RUN_OUT is a folder with ``matches.h5`` and ``poses.h5`` (``gsvisloc localize -o RUN_OUT``, or a learning curve's
 ``stepN`` folder). Under each query's true pose (its camera model, distortion included) it reports:
 
-- the matches' reprojection errors (the share in 0-2, 2-4, 4-8, 8-16, 16-32, 32-64, > 64 px), for all the
-  matches and for PnP's inliers;
-- how well the coarse score tells correct matches (within ``--correct-px``) from the rest (ROC AUC);
+- the matches' reprojection errors (the share in 0-2, 2-4, 4-8, 8-16, 16-32, 32-64, > 64 px; a point behind the
+  camera counts as > 64), for all the matches and for PnP's inliers (of the queries PnP posed);
+- how well the coarse score tells correct matches (within ``--correct-px``) from the rest (ROC AUC, the mean
+  over the queries);
 - the pose PnP gives on oracle subsets: only the correct matches, the score's top half, the correct matches of
   the score's top half, and all matches again (the same RANSAC settings as ``gsvisloc pnp``, one threshold);
 - how far the estimated pose moves the inliers' projections from the true ones (median, px): a pose error that
@@ -56,10 +57,9 @@ def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: fl
 
     gt = load_gt(gt_path)
     poses = read_results(run_out / "poses.h5")
-    errs_all, errs_inl, aucs, shifts = [], [], [], []
+    errs_all, errs_inl, aucs, shifts, thresholds = [], [], [], [], []
     subsets = ("all", "correct", "score_top_half", "correct_in_top_half")
     pose = {k: [] for k in subsets}
-    threshold = None
     with open_h5(run_out / "matches.h5", "matches") as f, open_h5(run_out / "poses.h5", "poses") as pf:
         cfg = json.loads(f.attrs["config"])
         for name in query_names(f):
@@ -68,22 +68,28 @@ def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: fl
             g = query_datasets(f, name, "matches", run_out / "matches.h5")
             kp, X, sc = g["keypoints"][...].astype(np.float64), g["points3D"][...].astype(np.float64), g["scores"][...]
             cam = parse_camera(str(g.attrs["camera"]))
-            if threshold is None:
-                if max_error is not None:
-                    threshold = max_error
-                elif "network_size" in g.attrs and "model" in cfg:
-                    W, H = (int(v) for v in g.attrs["network_size"])
-                    threshold = auto_max_error(cfg["model"], (cam.width / W, cam.height / H))
-                else:
-                    threshold = DEFAULT_MAX_ERROR
+            pg = query_datasets(pf, name, "poses", run_out / "poses.h5")
+            if max_error is not None:
+                threshold = max_error
+            elif "max_error" in pg.attrs:  # what pnp used for this query
+                threshold = float(pg.attrs["max_error"])
+            elif "network_size" in g.attrs and "image_size" in g.attrs:  # as pnp's auto value
+                (w, h), (wn, hn) = g.attrs["image_size"], g.attrs["network_size"]
+                threshold = auto_max_error(cfg.get("model", {}), (w / wn, h / hn))
+            else:
+                threshold = DEFAULT_MAX_ERROR
+            thresholds.append(threshold)
             uv, front = project(cam, gt[name], X)
-            err = np.where(front, np.linalg.norm(uv - kp, axis=1), np.inf)
+            err = np.linalg.norm(uv - kp, axis=1)
+            err = np.where(front & np.isfinite(err), err, np.inf)  # behind the camera or off the model: wrong
             ok = err <= correct_px
             errs_all.append(err)
-            p = poses[name]
-            est = p["cam_from_world"]
-            inl = query_datasets(pf, name, "poses", run_out / "poses.h5")["inlier_mask"][...].astype(bool)
-            if est is not None and len(inl) == len(err):
+            inl = pg["inlier_mask"][...].astype(bool)
+            if len(inl) != len(err):
+                raise SystemExit(f"{name}: poses.h5 has {len(inl)} inlier flags for {len(err)} matches: it was "
+                                 "made from another matches.h5")
+            est = poses[name]["cam_from_world"]
+            if est is not None:
                 errs_inl.append(err[inl])
                 uve, _ = project(cam, est, X[inl])
                 d = np.linalg.norm(uve - uv[inl], axis=1)
@@ -94,7 +100,7 @@ def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: fl
             for key, m in (("all", np.ones(len(sc), bool)), ("correct", ok), ("score_top_half", top),
                            ("correct_in_top_half", ok & top)):
                 r = solve(kp[m], X[m], cam, PnPConfig(max_error=threshold))
-                pose[key].append(pose_errors(r.cam_from_world, gt[name]) if r.success else (np.inf, 180.0))
+                pose[key].append(pose_errors(r.cam_from_world, gt[name]) if r.success else (np.inf, np.inf))
     if not errs_all:
         raise SystemExit(f"{run_out}: no query of matches.h5 has ground truth in {gt_path}")
     ea, ei = np.concatenate(errs_all), np.concatenate(errs_inl) if errs_inl else np.zeros(0)
@@ -107,11 +113,12 @@ def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: fl
         return {"median_t": float(np.median(a[:, 0])), "median_r_deg": float(np.median(a[:, 1])),
                 "recall_5cm_5deg": float(np.mean((a[:, 0] < 0.05) & (a[:, 1] < 5))), "queries": len(a)}
 
-    return {"queries": len(errs_all), "threshold_px": threshold, "correct_px": correct_px,
+    return {"queries": len(errs_all), "threshold_px": float(np.median(thresholds)),
+            "posed_queries": len(errs_inl), "correct_px": correct_px,
             "bins_px": [str(b) for b in BINS], "error_share_all": hist(ea), "error_share_inliers": hist(ei),
             "correct_share_all": float(np.mean(ea <= correct_px)),
             "correct_share_inliers": float(np.mean(ei <= correct_px)) if len(ei) else float("nan"),
-            "score_auc": float(np.nanmean(aucs)), "median_inlier_shift_px": float(np.nanmedian(shifts)) if shifts else float("nan"),
+            "score_auc_mean_per_query": float(np.nanmean(aucs)), "median_inlier_shift_px": float(np.nanmedian(shifts)) if shifts else float("nan"),
             "pnp": {k: summary(v) for k, v in pose.items()}}
 
 
@@ -120,19 +127,22 @@ def main() -> None:
     ap.add_argument("run_out", type=Path, help="a folder with matches.h5 and poses.h5")
     ap.add_argument("--gt", type=Path, required=True, help="ground truth (hloc poses file, COLMAP model, transforms.json)")
     ap.add_argument("--correct-px", type=float, default=8.0, help="a match within this many original pixels is correct")
-    ap.add_argument("--max-error", type=float, default=None, help="RANSAC threshold, original px (default: auto, as pnp)")
+    ap.add_argument("--max-error", type=float, default=None,
+                    help="RANSAC threshold for the subsets, original px (default: the one pnp used per query)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     res = analyse(a.run_out, a.gt, a.correct_px, a.max_error)
-    print(f"{res['queries']} queries; RANSAC threshold {res['threshold_px']:.1f} px; correct: within {a.correct_px:g} px")
+    print(f"{res['queries']} queries ({res['posed_queries']} posed by PnP); RANSAC threshold {res['threshold_px']:.1f} px "
+          f"(median); correct: within {a.correct_px:g} px")
     print("reprojection error bins (px):  " + "  ".join(f"{lo}-{hi}" for lo, hi in zip(BINS[:-1], BINS[1:])))
     print("  all matches  " + "  ".join(f"{100 * v:.1f}%" for v in res["error_share_all"]))
     print("  PnP inliers  " + "  ".join(f"{100 * v:.1f}%" for v in res["error_share_inliers"]))
     print(f"correct: {100 * res['correct_share_all']:.1f}% of matches, {100 * res['correct_share_inliers']:.1f}% of inliers; "
-          f"score ROC AUC {res['score_auc']:.3f}")
+          f"score ROC AUC {res['score_auc_mean_per_query']:.3f} (mean per query)")
     print(f"the estimated pose moves the inliers' projections by {res['median_inlier_shift_px']:.2f} px (median)")
+    print("PnP (centre error x 100 in scene units: cm of a metric scene; recall within 0.05 units and 5 deg):")
     for k, s in res["pnp"].items():
-        print(f"  PnP on {k:<20} median {100 * s['median_t']:.2f} cm / {s['median_r_deg']:.2f} deg, "
+        print(f"  on {k:<20} median {100 * s['median_t']:.2f} / {s['median_r_deg']:.2f} deg, "
               f"{100 * s['recall_5cm_5deg']:.0f}% within 5 cm/5 deg")
     if a.json:
         a.json.write_text(json.dumps(res, indent=2) + "\n")

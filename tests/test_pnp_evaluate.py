@@ -151,8 +151,9 @@ def test_gt_from_transforms_json():
 
 
 def test_pnp_anatomy_script_measures_matches_against_truth(tmp_path, rng):
-    """scripts/pnp_anatomy.py on matches whose errors are known: 60 % within 1 px, 40 % 20-40 px off and scored
-    lower; the shares, the score's AUC and the oracle PnP follow from that construction."""
+    """scripts/pnp_anatomy.py on matches whose errors are known: 60 % within 1 px, 40 % 20-40 px off; half the
+    correct ones scored above and half below the wrong ones (an AUC of exactly 0.5); a fourth query PnP cannot
+    pose. The shares, the AUC, the threshold pnp recorded and the oracle PnP follow from that construction."""
     import importlib.util
     from pathlib import Path
 
@@ -164,7 +165,7 @@ def test_pnp_anatomy_script_measures_matches_against_truth(tmp_path, rng):
     assert mod.auc(np.ones(3), np.ones(4)) == 0.5
     cam = parse_camera(CAM)
     gts, queries = {}, {}
-    for q in range(3):
+    for q in range(4):
         gt = rigid_from_wxyz_t(np.r_[1.0, rng.normal(0, 0.05, 3)], rng.normal(0, 0.2, 3))
         uv0 = rng.uniform([20, 20], [620, 460], (400, 2))
         M = gt.matrix()
@@ -173,23 +174,29 @@ def test_pnp_anatomy_script_measures_matches_against_truth(tmp_path, rng):
         wrong = np.arange(400) >= 240
         ang = rng.uniform(0, 2 * np.pi, wrong.sum())
         kp[wrong] += rng.uniform(20, 40, wrong.sum())[:, None] * np.c_[np.cos(ang), np.sin(ang)]
-        queries[f"q{q}.png"] = (kp, X, cam)
+        n = 400 if q < 3 else 3  # the last query: too few matches for PnP
+        queries[f"q{q}.png"] = (kp[:n], X[:n], cam)
         gts[f"q{q}.png"] = gt
     with BatchWriter(tmp_path / "matches.h5", "matches", config={}, inputs={}, scene_id="s", model_id="m") as w:
         for name, (kp, X, c) in queries.items():
-            score = np.where(np.arange(len(kp)) >= 240, 0.1, 0.9).astype(np.float32)
+            i = np.arange(len(kp))
+            score = np.where(i >= 240, 0.5, np.where(i < 120, 0.9, 0.2)).astype(np.float32)
             w.add(name, {"keypoints": kp.astype(np.float32), "points3D": X.astype(np.float32), "scores": score},
                   {"camera": camera_to_text(c)})
-    pnp.run(pnp.PnPConfig(), tmp_path / "matches.h5", tmp_path / "poses.h5")
+    pnp.run(pnp.PnPConfig(max_error=5.0), tmp_path / "matches.h5", tmp_path / "poses.h5")
     gt_txt = tmp_path / "gt.txt"
     gt_txt.write_text("".join(f"{n} {' '.join(map(str, r.rotation.quat[[3, 0, 1, 2]]))} {' '.join(map(str, r.translation))}\n"
                               for n, r in gts.items()))
     res = mod.analyse(tmp_path, gt_txt, correct_px=8.0)
-    assert res["queries"] == 3 and res["threshold_px"] == pnp.DEFAULT_MAX_ERROR
-    assert res["correct_share_all"] == pytest.approx(0.6, abs=1e-6)
-    assert res["error_share_all"][0] == pytest.approx(0.6, abs=1e-6)  # every correct one within 2 px
-    assert sum(res["error_share_all"][4:6]) == pytest.approx(0.4, abs=1e-6)  # the rest 16-64 px
-    assert res["correct_share_inliers"] > 0.99 and res["score_auc"] == 1.0
+    assert res["queries"] == 4 and res["posed_queries"] == 3
+    assert res["threshold_px"] == 5.0  # the threshold pnp recorded, not the script's own
+    n_all = 3 * 400 + 3
+    assert res["correct_share_all"] == pytest.approx((3 * 240 + 3) / n_all, abs=1e-6)
+    assert res["error_share_all"][0] == pytest.approx((3 * 240 + 3) / n_all, abs=1e-4)  # every correct one within 2 px
+    assert sum(res["error_share_all"][4:6]) == pytest.approx(3 * 160 / n_all, abs=1e-4)  # the rest 16-64 px
+    assert res["correct_share_inliers"] > 0.99
+    assert res["score_auc_mean_per_query"] == pytest.approx(0.5)  # 120 correct above the wrong, 120 below
     assert res["median_inlier_shift_px"] < 0.5
-    for key in ("all", "correct", "score_top_half", "correct_in_top_half"):
-        assert res["pnp"][key]["recall_5cm_5deg"] == 1.0 and res["pnp"][key]["queries"] == 3
+    for key in ("all", "correct", "score_top_half", "correct_in_top_half"):  # the fourth query fails in each
+        assert res["pnp"][key]["recall_5cm_5deg"] == 0.75 and res["pnp"][key]["queries"] == 4
+    assert mod.analyse(tmp_path, gt_txt, max_error=3.0)["threshold_px"] == 3.0
