@@ -231,8 +231,8 @@ def resolve_model(preset: str, model_set: dict, arch: dict, init_from: str, scen
     except (TypeError, ValueError):
         run_model = None  # a bad --set: _model_config says what is wrong
     layout_note = _auto_layout(preset, model_set, run_model, init_from, scenes, saved)
-    if run_model is not None and "point_layout" in model_set:
-        run_model = run_model.with_(point_layout=model_set["point_layout"])
+    if run_model is not None:
+        run_model = run_model.with_(**{k: model_set[k] for k in ("point_layout", "num_points") if k in model_set})
     recorded = saved["train"]["config"] if saved is not None else None
     init_path, digest, note = _resolve_init(init_from, run_model, backbone_weights, recorded)
     return _model_config(preset, model_set, init_path), init_path, digest, [layout_note, note]
@@ -243,21 +243,28 @@ def _auto_layout(preset: str, model_set: dict, run_model, init_from: str, scenes
     """The cpu recipe's point layout when the run is not told one (``--set point_layout``) and does not start
     from a named model (whose layout it takes): a new run measures its training scenes (stages/training/layout.py:
     an object-centric scene gets the adaptive layout, a room the grid; ~0.5-1 s a scene, before the run's clock
-    starts), a resumed one keeps its folder's. Sets ``model_set["point_layout"]``; -> the line to print, or None."""
+    starts), a resumed one keeps its folder's. The adaptive layout so chosen comes with its own number of scene
+    points (``ADAPTIVE_POINTS``) unless ``--set num_points`` gives one. Sets ``model_set["point_layout"]`` (and
+    ``"num_points"``); -> the line to print, or None."""
     if preset != "cpu" or "point_layout" in model_set or init_from not in ("auto", "none"):
         return None
     if saved is not None:
         model_set["point_layout"] = saved["model"].get("point_layout", "grid")
+        model_set.setdefault("num_points", saved["model"]["num_points"])
         return None
     if run_model is None:
         return None  # a bad --set: the run's own check says what is wrong
-    from stages.training.layout import CONCENTRATED, scene_layout
+    from stages.training.layout import ADAPTIVE_POINTS, CONCENTRATED, scene_layout
 
     layout, shares = scene_layout(scenes, run_model)
     model_set["point_layout"] = layout
+    points = ""
+    if layout == "adaptive" and "num_points" not in model_set:
+        model_set["num_points"] = ADAPTIVE_POINTS
+        points = f", {ADAPTIVE_POINTS:,} scene points"
     share = " / ".join(f"{100 * s:.1f}" for s in shares) if len(shares) <= 4 else \
         f"{100 * min(shares):.1f}-{100 * max(shares):.1f}"
-    return (f"point layout: {layout} (half the Gaussians lie in {share} % of a uniform grid's cells; under "
+    return (f"point layout: {layout}{points} (half the Gaussians lie in {share} % of a uniform grid's cells; under "
             f"{100 * CONCENTRATED:.0f} % in every training scene, an object-centric scene, takes the adaptive layout; "
             f"--set point_layout={'grid' if layout == 'adaptive' else 'adaptive'} overrides)")
 
@@ -301,7 +308,7 @@ def _resolve_init(value: str, run_model, backbone_weights: str | None,
     nearest = None
     for name, path in starts:
         saved = ModelConfig.from_json(read_model_json(path))
-        diff = architecture_diff(saved, run_model, same_inputs=True)
+        diff = architecture_diff(saved, run_model, same_layout=True)
         if not diff:
             return path, _sha256(path), (f"starting from the shipped {name} model (fine-tuning; --init-from none "
                                          "trains from random weights)")

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.training.layout import CONCENTRATED, choose_layout, encoder_means, grid_concentration
+from stages.training.layout import ADAPTIVE_POINTS, CONCENTRATED, choose_layout, encoder_means, grid_concentration
 
 
 def test_grid_concentration_tells_spread_points_from_crowded_ones():
@@ -72,11 +72,18 @@ def test_cli_train_takes_the_adaptive_layout_on_an_object_and_the_grid_in_a_room
         if code:
             return r.output, None, None
         meta = json.loads((tmp_path / name / "last.json").read_text())
+        points[name] = meta["model"]["num_points"]
         return r.output, meta["model"].get("point_layout", "grid"), meta["train"]["config"]["init_from"]
 
+    points = {}
+    grid_points = json.loads(shipped_model("default").with_suffix(".json").read_text())["model"]["num_points"]
+    obj_points = json.loads(shipped_model("object").with_suffix(".json").read_text())["model"]["num_points"]
+    assert ADAPTIVE_POINTS < obj_points  # so that the counts below say which came from where
+
     out, layout, init = run([tiny_object], "obj")
-    assert layout == "adaptive" and "point layout: adaptive (half the Gaussians lie in" in out
-    assert init == obj_start and "starting from the shipped object model" in out
+    assert layout == "adaptive" and "point layout: adaptive, 1,024 scene points (half the Gaussians lie in" in out
+    assert init == obj_start and "starting from the shipped object model" in out  # its layout, another count
+    assert points["obj"] == ADAPTIVE_POINTS and f"adaptive, {ADAPTIVE_POINTS:,} scene points" in out
     out, _, _ = run([tiny_object], "obj", code=2)  # a folder that holds a run is refused before any measuring
     assert "holds a run already" in out and "point layout" not in out
     out, layout, init = run([tiny_synth], "room")
@@ -94,8 +101,13 @@ def test_cli_train_takes_the_adaptive_layout_on_an_object_and_the_grid_in_a_room
     assert layout == "adaptive" and init is None  # random weights, the measured layout still
     out, layout, init = run([tiny_object], "linear", "--scene-encoder", "linear")  # its points follow the layout
     assert layout == "adaptive" and init is None and "point layout: adaptive" in out
+    out, layout, init = run([tiny_object], "counted", "--set", "num_points=500")  # a count given is kept
+    assert layout == "adaptive" and points["counted"] == 500 and init == obj_start
+    assert points["room"] == points["told"] == points["mixed"] == grid_points  # the grid keeps the preset's count
+    assert points["named_obj"] == obj_points and points["none"] == ADAPTIVE_POINTS
     out, layout, init = run([tiny_object], "obj", "--resume", "--minutes", "0.05")
     assert layout == "adaptive" and "point layout" not in out and init == obj_start
+    assert points["obj"] == ADAPTIVE_POINTS  # the folder's count
     out, layout, init = run([tiny_object], "told", "--resume", "--minutes", "0.05")  # not measured again (adaptive)
     assert layout == "grid" and "point layout" not in out and init == room_start
 

@@ -626,8 +626,8 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     assert init == digest and drift < 1e-3  # named, it fine-tunes: no weight depends on the layout
     out, init, drift = run("points_ft", "--set", "num_points=150", "--init-from", "default")
     assert init == digest and drift < 1e-3  # nor on the number of scene points
-    out, init, drift = run("points_auto", "--set", "num_points=150")
-    assert init is None and "differs from the shipped default's (num_points)" in out  # auto: the start's own inputs
+    out, init, drift = run("points_auto", "--set", "num_points=150")  # auto picks a start by its layout, not its
+    assert init == digest and drift < 1e-3 and "starting from the shipped default model" in out  # point count
     out, init, drift = run("temp", "--set", "temperature=0.05")  # no weight depends on the score's scale either
     assert init == digest and drift < 1e-3 and "starting from the shipped default model" in out
     assert json.loads((tmp_path / "temp" / "last.json").read_text())["model"]["temperature"] == 0.05

@@ -15,7 +15,9 @@ INFERENCE_ONLY = ("threshold", "image_width", "image_height", "fine_readout")
 # kernels mean the same under either layout, and the voxel sizes follow the point count): ``--init-from CKPT``
 # fine-tunes a model trained with one under another; ``--init-from auto`` takes the shipped start of the run's own
 # inputs (the shipped grid model fine-tuned under the adaptive layout was behind the grid on a room, EXPERIMENTS.md)
-INPUT_ONLY = ("point_layout", "num_points", "num_gaussians")
+LAYOUT = ("point_layout",)
+SAMPLING = ("num_points", "num_gaussians")  # how many scene points and Gaussians: they follow the layout
+INPUT_ONLY = LAYOUT + SAMPLING
 # settings of how the coarse scores are scaled, not of any weight: a run fine-tunes from a model trained under
 # another value (``--init-from auto`` included) and takes its own
 SCORE_ONLY = ("temperature",)
@@ -42,10 +44,10 @@ def save(tr, tag: str = "last") -> Path | None:
                   "param_groups": groups}})
 
 
-def architecture_diff(saved, mcfg, same_inputs: bool = False) -> list[str]:
-    """The model settings in which a saved model's config and a run's differ, the inference-only and score-only
-    ones aside and, unless ``same_inputs``, the input-only ones (empty: the saved weights fit the run's model)."""
-    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + SCORE_ONLY + (() if same_inputs else INPUT_ONLY)}
+def architecture_diff(saved, mcfg, same_layout: bool = False) -> list[str]:
+    """The model settings in which a saved model's config and a run's differ, the inference-only, score-only and
+    sampling ones aside and, unless ``same_layout``, the layout (empty: the saved weights fit the run's model)."""
+    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + SCORE_ONLY + SAMPLING + (() if same_layout else LAYOUT)}
     return _differing(saved.with_(**keep).to_json(), mcfg.to_json())
 
 

@@ -20,6 +20,14 @@ import numpy as np
 CONCENTRATED = 0.05  # share of occupied grid cells holding half the Gaussians, under which a scene is "concentrated"
 
 
+# the scene points of a run that takes the adaptive layout by this measurement (the cpu preset's 2,048 otherwise):
+# on the orbit objects 2,048 adaptive points put 2.9 visible points in each coarse cell they fall in (1.4 in a room
+# under the grid), and a mutual nearest neighbour keeps one of them; 1,024 (1.8 per cell) put 49 % of the matches
+# in their exact cell instead of 38 % and gave obj103 2.8 cm / 68 % before refinement at 30 minutes instead of
+# 9.2 cm / 16 %, 0.9x the time per step (EXPERIMENTS.md, "early morning" of 2026-12-18)
+ADAPTIVE_POINTS = 1024
+
+
 def grid_concentration(means_N3: np.ndarray, num_points: int) -> float:
     """The fraction of the occupied cells of a uniform grid with about ``num_points`` cells that together hold
     half of the points (the fullest cells first): 0.5 when the points are spread evenly, near 0 when they crowd."""
