@@ -118,7 +118,8 @@ def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: fl
             "bins_px": [str(b) for b in BINS], "error_share_all": hist(ea), "error_share_inliers": hist(ei),
             "correct_share_all": float(np.mean(ea <= correct_px)),
             "correct_share_inliers": float(np.mean(ei <= correct_px)) if len(ei) else float("nan"),
-            "score_auc_mean_per_query": float(np.nanmean(aucs)), "median_inlier_shift_px": float(np.nanmedian(shifts)) if shifts else float("nan"),
+            "score_auc_mean_per_query": float(np.nanmean(aucs)),
+            "median_inlier_shift_px": float(np.nanmedian(shifts)) if shifts else float("nan"),
             "pnp": {k: summary(v) for k, v in pose.items()}}
 
 

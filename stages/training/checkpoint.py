@@ -14,10 +14,10 @@ INFERENCE_ONLY = ("threshold", "image_width", "image_height", "fine_readout")
 # settings of what the scene encoder is given, not of any weight (each KPConv point has its own radius, so the
 # kernels mean the same under either layout, and the voxel sizes follow the point count): ``--init-from CKPT``
 # fine-tunes a model trained with one under another; ``--init-from auto`` takes the shipped start of the run's own
-# inputs (the shipped grid model fine-tuned under the adaptive layout was behind the grid on a room, EXPERIMENTS.md)
+# layout (the shipped grid model fine-tuned under the adaptive layout was behind the grid on a room), whatever its
+# point count (the object start, trained at 2,048 points, was a good start of 1,024-point runs; EXPERIMENTS.md)
 LAYOUT = ("point_layout",)
-SAMPLING = ("num_points", "num_gaussians")  # how many scene points and Gaussians: they follow the layout
-INPUT_ONLY = LAYOUT + SAMPLING
+SAMPLING = ("num_points", "num_gaussians")  # how many scene points and Gaussians
 # settings of how the coarse scores are scaled, not of any weight: a run fine-tunes from a model trained under
 # another value (``--init-from auto`` included) and takes its own
 SCORE_ONLY = ("temperature",)
@@ -95,7 +95,7 @@ def resume(tr, tag: str = "last") -> bool:
 def init_weights(tr, path: Path) -> None:
     """Start from a trained model's weights (fine-tuning; a fresh optimizer). Its architecture must be the
     run's: the same config apart from inference, score and input settings (INFERENCE_ONLY, SCORE_ONLY,
-    INPUT_ONLY), which no weight depends on."""
+    LAYOUT, SAMPLING), which no weight depends on."""
     from ..artifacts import sha256_file
     from ..nets.config import ModelConfig
     from ..nets.weights import checkpoint_paths, load_model, read_model_json

@@ -12,7 +12,8 @@ model's N_G Gaussians), the share of a uniform grid's occupied cells (sized for 
 that hold half of the Gaussians: 0.4-0.7 % on the synthetic orbit objects, 26-29 % on the synthetic rooms,
 12.9 % on the real captured guitar (which gets the grid; neither layout was measured on a real capture). Under
 ``CONCENTRATED`` in every training scene the run takes the adaptive layout; else the grid (a mixed set of scenes
-keeps the preset's grid, the layout the cross-scene runs used)."""
+keeps the preset's grid, the layout the cross-scene runs used). The adaptive layout so taken comes with
+``ADAPTIVE_POINTS`` scene points instead of the preset's ``num_points``."""
 from __future__ import annotations
 
 import numpy as np
@@ -23,8 +24,9 @@ CONCENTRATED = 0.05  # share of occupied grid cells holding half the Gaussians, 
 # the scene points of a run that takes the adaptive layout by this measurement (the cpu preset's 2,048 otherwise):
 # on the orbit objects 2,048 adaptive points put 2.9 visible points in each coarse cell they fall in (1.4 in a room
 # under the grid), and a mutual nearest neighbour keeps one of them; 1,024 (1.8 per cell) put 49 % of the matches
-# in their exact cell instead of 38 % and gave obj103 2.8 cm / 68 % before refinement at 30 minutes instead of
-# 9.2 cm / 16 %, 0.9x the time per step (EXPERIMENTS.md, "early morning" of 2026-12-18)
+# in their exact cell instead of 38 % and gave, before refinement at 30 minutes, obj103 2.8 cm / 68 % instead of
+# 9.2 cm / 16 % and obj104 1.3 cm / 100 % instead of 2.9 cm / 74 %, at 0.8-0.9x the time per step (EXPERIMENTS.md,
+# "H-N")
 ADAPTIVE_POINTS = 1024
 
 
