@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """What holds a PnP pose back: a localize output's matches and PnP poses measured against the ground truth.
 
-    python3 scripts/pnp_anatomy.py RUN_OUT --gt SCENE/gt_test.txt [--correct-px 8] [--json out.json]
+    python3 scripts/pnp_anatomy.py RUN_OUT --gt SCENE/gt_test.txt [--correct-px 8] [--score-cuts 0.1,0.25]
+                                   [--json out.json]
 
 RUN_OUT is a folder with ``matches.h5`` and ``poses.h5`` (``gsvisloc localize -o RUN_OUT``, or a learning curve's
 ``stepN`` folder). Under each query's true pose (its camera model, distortion included) it reports:
@@ -11,7 +12,12 @@ RUN_OUT is a folder with ``matches.h5`` and ``poses.h5`` (``gsvisloc localize -o
 - how well the coarse score tells correct matches (within ``--correct-px``) from the rest (ROC AUC, the mean
   over the queries);
 - the pose PnP gives on oracle subsets: only the correct matches, the score's top half, the correct matches of
-  the score's top half, and all matches again (the same RANSAC settings as ``gsvisloc pnp``, one threshold);
+  the score's top half, as many correct matches drawn at random (a control: what the top half costs beyond
+  its count), and all matches again (the same RANSAC settings as ``gsvisloc pnp``, one threshold);
+  with ``--score-cuts``, also each view's matches less its lowest-scored share (a per-view score cut: what a
+  threshold on the coarse score would leave PnP, without choosing one threshold for all views);
+- per quarter of each view's matches by score (best first): the share correct and the median depth under the
+  true pose (in scene units): whether the score ranks by where a point lies as much as by whether it is right;
 - how far the estimated pose moves the inliers' projections from the true ones (median, px): a pose error that
   moves them by about a pixel is one the matches cannot pin.
 
@@ -48,7 +54,13 @@ def auc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float(u / (len(pos) * len(neg)))
 
 
-def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: float | None = None) -> dict:
+def cut_key(share: float) -> str:
+    """The subset name of a per-view score cut: ``drop_lowest_10pct`` for 0.1."""
+    return f"drop_lowest_{100 * share:g}pct"
+
+
+def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: float | None = None,
+            score_cuts: tuple[float, ...] = ()) -> dict:
     from stages.artifacts import open_h5, query_datasets, query_names
     from stages.evaluate import load_gt, pose_errors
     from stages.geometry import parse_camera
@@ -58,8 +70,15 @@ def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: fl
     gt = load_gt(gt_path)
     poses = read_results(run_out / "poses.h5")
     errs_all, errs_inl, aucs, shifts, thresholds = [], [], [], [], []
-    subsets = ("all", "correct", "score_top_half", "correct_in_top_half")
+    for share in score_cuts:
+        if not 0 < share < 1:
+            raise SystemExit(f"--score-cuts: {share:g} is not a share between 0 and 1")
+    subsets = ("all", "correct", "score_top_half", "correct_in_top_half", "correct_random_as_many") + \
+        tuple(cut_key(c) for c in score_cuts)
+    rng = np.random.default_rng(0)
+    quarter_rows = []  # per match: score quarter (0 = best), correct, depth under the true pose
     pose = {k: [] for k in subsets}
+    kept = {k: [0, 0] for k in subsets}  # matches PnP was given, correct ones among them
     with open_h5(run_out / "matches.h5", "matches") as f, open_h5(run_out / "poses.h5", "poses") as pf:
         cfg = json.loads(f.attrs["config"])
         for name in query_names(f):
@@ -95,23 +114,45 @@ def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: fl
                 d = np.linalg.norm(uve - uv[inl], axis=1)
                 shifts.append(float(np.median(d[np.isfinite(d)])) if np.isfinite(d).any() else float("nan"))
             aucs.append(auc(sc[ok], sc[~ok]))
-            top = np.zeros(len(sc), bool)
-            top[np.argsort(-sc, kind="stable")[:len(sc) // 2]] = True
-            for key, m in (("all", np.ones(len(sc), bool)), ("correct", ok), ("score_top_half", top),
-                           ("correct_in_top_half", ok & top)):
+            order = np.argsort(-sc, kind="stable")  # best first
+
+            def best(n):
+                m = np.zeros(len(sc), bool)
+                m[order[:n]] = True
+                return m
+
+            top = best(len(sc) // 2)
+            rand = np.zeros(len(sc), bool)
+            rand[rng.choice(np.flatnonzero(ok), int((ok & top).sum()), replace=False)] = True
+            rank = np.empty(len(sc))
+            rank[order] = np.arange(len(sc))
+            depth = X @ gt[name][:, :3].T[:, 2] + gt[name][2, 3]
+            quarter_rows.append(np.c_[np.minimum(4 * rank // max(len(sc), 1), 3), ok, depth])
+            cuts = [(cut_key(c), best(len(sc) - int(np.floor(c * len(sc))))) for c in score_cuts]
+            for key, m in [("all", np.ones(len(sc), bool)), ("correct", ok), ("score_top_half", top),
+                           ("correct_in_top_half", ok & top), ("correct_random_as_many", rand)] + cuts:
+                kept[key][0] += int(m.sum())
+                kept[key][1] += int((m & ok).sum())
                 r = solve(kp[m], X[m], cam, PnPConfig(max_error=threshold))
                 pose[key].append(pose_errors(r.cam_from_world, gt[name]) if r.success else (np.inf, np.inf))
     if not errs_all:
         raise SystemExit(f"{run_out}: no query of matches.h5 has ground truth in {gt_path}")
     ea, ei = np.concatenate(errs_all), np.concatenate(errs_inl) if errs_inl else np.zeros(0)
 
+    qr = np.concatenate(quarter_rows)
+    quarters = [{"correct_share": float(qr[qr[:, 0] == i, 1].mean()), "median_depth": float(np.median(qr[qr[:, 0] == i, 2]))}
+                if (qr[:, 0] == i).any() else {"correct_share": float("nan"), "median_depth": float("nan")}
+                for i in range(4)]
+
     def hist(e):
         return [round(float(v), 4) for v in np.histogram(e, BINS)[0] / max(len(e), 1)]
 
-    def summary(rows):
+    def summary(rows, key):
         a = np.array(rows, float)
+        n, good = kept[key]
         return {"median_t": float(np.median(a[:, 0])), "median_r_deg": float(np.median(a[:, 1])),
-                "recall_5cm_5deg": float(np.mean((a[:, 0] < 0.05) & (a[:, 1] < 5))), "queries": len(a)}
+                "recall_5cm_5deg": float(np.mean((a[:, 0] < 0.05) & (a[:, 1] < 5))), "queries": len(a),
+                "matches": n, "correct_share": good / n if n else float("nan")}
 
     return {"queries": len(errs_all), "threshold_px": float(np.median(thresholds)),
             "posed_queries": len(errs_inl), "correct_px": correct_px,
@@ -119,8 +160,9 @@ def analyse(run_out: Path, gt_path: Path, correct_px: float = 8.0, max_error: fl
             "correct_share_all": float(np.mean(ea <= correct_px)),
             "correct_share_inliers": float(np.mean(ei <= correct_px)) if len(ei) else float("nan"),
             "score_auc_mean_per_query": float(np.nanmean(aucs)),
+"score_quarters": quarters,
             "median_inlier_shift_px": float(np.nanmedian(shifts)) if shifts else float("nan"),
-            "pnp": {k: summary(v) for k, v in pose.items()}}
+            "pnp": {k: summary(v, k) for k, v in pose.items()}}
 
 
 def main() -> None:
@@ -130,9 +172,16 @@ def main() -> None:
     ap.add_argument("--correct-px", type=float, default=8.0, help="a match within this many original pixels is correct")
     ap.add_argument("--max-error", type=float, default=None,
                     help="RANSAC threshold for the subsets, original px (default: the one pnp used per query)")
+    ap.add_argument("--score-cuts", default="",
+                    help="comma-separated shares (e.g. 0.1,0.25): PnP again on each view's matches less its "
+                         "lowest-scored share")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
-    res = analyse(a.run_out, a.gt, a.correct_px, a.max_error)
+    try:
+        cuts = tuple(float(v) for v in a.score_cuts.split(",") if v.strip())
+    except ValueError:
+        ap.error(f"--score-cuts: {a.score_cuts!r} is not a comma-separated list of numbers")
+    res = analyse(a.run_out, a.gt, a.correct_px, a.max_error, cuts)
     print(f"{res['queries']} queries ({res['posed_queries']} posed by PnP); RANSAC threshold {res['threshold_px']:.1f} px "
           f"(median); correct: within {a.correct_px:g} px")
     print("reprojection error bins (px):  " + "  ".join(f"{lo}-{hi}" for lo, hi in zip(BINS[:-1], BINS[1:])))
@@ -140,11 +189,14 @@ def main() -> None:
     print("  PnP inliers  " + "  ".join(f"{100 * v:.1f}%" for v in res["error_share_inliers"]))
     print(f"correct: {100 * res['correct_share_all']:.1f}% of matches, {100 * res['correct_share_inliers']:.1f}% of inliers; "
           f"score ROC AUC {res['score_auc_mean_per_query']:.3f} (mean per query)")
+    print("per score quarter (best first): correct " + ", ".join(f"{100 * q['correct_share']:.1f}%" for q in res["score_quarters"])
+          + "; median depth " + ", ".join(f"{q['median_depth']:.2f}" for q in res["score_quarters"]))
     print(f"the estimated pose moves the inliers' projections by {res['median_inlier_shift_px']:.2f} px (median)")
     print("PnP (centre error x 100 in scene units: cm of a metric scene; recall within 0.05 units and 5 deg):")
     for k, s in res["pnp"].items():
-        print(f"  on {k:<20} median {100 * s['median_t']:.2f} / {s['median_r_deg']:.2f} deg, "
-              f"{100 * s['recall_5cm_5deg']:.0f}% within 5 cm/5 deg")
+        print(f"  on {k:<22} median {100 * s['median_t']:.2f} / {s['median_r_deg']:.2f} deg, "
+              f"{100 * s['recall_5cm_5deg']:.0f}% within 5 cm/5 deg ({s['matches']:,} matches, "
+              f"{100 * s['correct_share']:.1f}% correct)")
     if a.json:
         a.json.write_text(json.dumps(res, indent=2) + "\n")
 

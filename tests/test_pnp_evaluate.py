@@ -197,6 +197,24 @@ def test_pnp_anatomy_script_measures_matches_against_truth(tmp_path, rng):
     assert res["correct_share_inliers"] > 0.99
     assert res["score_auc_mean_per_query"] == pytest.approx(0.5)  # 120 correct above the wrong, 120 below
     assert res["median_inlier_shift_px"] < 0.5
-    for key in ("all", "correct", "score_top_half", "correct_in_top_half"):  # the fourth query fails in each
+    for key in ("all", "correct", "score_top_half", "correct_in_top_half", "correct_random_as_many"):  # the fourth query fails in each
         assert res["pnp"][key]["recall_5cm_5deg"] == 0.75 and res["pnp"][key]["queries"] == 4
+    assert res["pnp"]["all"]["matches"] == n_all and res["pnp"]["correct"]["correct_share"] == 1.0
+    # by score, best first, a full view is 120 correct (0.9), 160 wrong (0.5), 120 correct (0.2): its quarters of
+    # 100 hold 100, 20, 20 and 100 correct; the 3-match view (all 0.9) puts one each in the first three
+    assert [q["correct_share"] for q in res["score_quarters"]] == pytest.approx([1.0, 61 / 301, 61 / 301, 1.0])
+    assert all(2 - 1e-6 <= q["median_depth"] <= 5 + 1e-6 for q in res["score_quarters"])  # drawn in 2-5
+    # the control: as many correct matches as the top half holds (120 a full view, 1 of 3), drawn from the correct
+    assert res["pnp"]["correct_random_as_many"]["matches"] == 3 * 120 + 1
+    assert res["pnp"]["correct_random_as_many"]["correct_share"] == 1.0
     assert mod.analyse(tmp_path, gt_txt, max_error=3.0)["threshold_px"] == 3.0
+    # a per-view cut of 30 %: 120 of each full view's 400 go, the 0.2-scored correct ones (below the wrong
+    # ones' 0.5); of the 3-match view floor(0.9) = none; 90 %: 360 go, leaving the 40 best (all correct), and
+    # floor(2.7) = 2 of the 3
+    cut = mod.analyse(tmp_path, gt_txt, score_cuts=(0.3, 0.9))["pnp"]
+    assert cut["drop_lowest_30pct"]["matches"] == 3 * 280 + 3
+    assert cut["drop_lowest_30pct"]["correct_share"] == pytest.approx((3 * 120 + 3) / (3 * 280 + 3))
+    assert cut["drop_lowest_90pct"]["matches"] == 3 * 40 + 1 and cut["drop_lowest_90pct"]["correct_share"] == 1.0
+    assert cut["drop_lowest_90pct"]["recall_5cm_5deg"] == 0.75
+    with pytest.raises(SystemExit, match="between 0 and 1"):
+        mod.analyse(tmp_path, gt_txt, score_cuts=(1.5,))
