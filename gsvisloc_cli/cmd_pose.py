@@ -97,6 +97,9 @@ def refine_cmd(
                                                   "file of kornia's LoFTR weights (see stages/matchers/loftr.py)."),
     max_error: float = typer.Option(4.0, help="PnP inlier threshold in original-image pixels."),
     min_inliers: int = typer.Option(12, help="An iteration with fewer inliers keeps the previous pose."),
+    max_depth_spread: float = typer.Option(0.02, help="Drop a render keypoint whose 5 x 5 rendered depths span "
+                                           "more than this share (max/min - 1): on a silhouette the depth is "
+                                           "a blend of two surfaces. 0 keeps them."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Write per query: matches coloured by reprojection "
                                                            "error, and query | input-pose render | refined render."),
     max_image_pixels: int = MaxPixelsOpt,
@@ -108,7 +111,8 @@ def refine_cmd(
     from .console import err, kv_table, print_json, progress_bar
 
     cfg = refine.RefineConfig(iterations=iterations, matcher=matcher, matcher_weights=matcher_weights,
-                              max_error=max_error, min_inliers=min_inliers, max_image_pixels=max_image_pixels)
+                              max_error=max_error, min_inliers=min_inliers, max_depth_spread=max_depth_spread,
+                              max_image_pixels=max_image_pixels)
     with progress_bar("refining poses", enabled=not quiet) as update:
         path = refine.run(cfg, poses, scene, images, output, queries, poses_txt, overwrite=overwrite, progress=update,
                           viz_dir=viz)

@@ -1,7 +1,8 @@
 """Stage ``refine`` (GS-CPR, paper 3.4): render the 3DGS at the current pose, match the query to the render,
 lift the render's keypoints with the rendered depth, and solve PnP + RANSAC again; ``iterations`` times.
 
-An iteration whose PnP has fewer than ``min_inliers`` inliers keeps the previous pose. Each iteration is
+Render keypoints on a depth edge are left out (``max_depth_spread``; all are used again when PnP fails
+without them). An iteration whose PnP has fewer than ``min_inliers`` inliers keeps the previous pose. Each iteration is
 recorded per query: ``iter_cam_from_world (I, 3, 4)``, ``iter_num_matches``, ``iter_num_inliers``,
 ``iter_accepted``. Input poses come from poses.h5 (cameras included) or any hloc poses.txt with a query list,
 so the poses of other localizers can be refined too.
@@ -27,6 +28,7 @@ class RefineConfig:
     max_error: float = 4.0        # PnP threshold in original-image pixels
     min_inliers: int = 12        # 20 before: it threw away correct poses of 15-19 SIFT matches on plain walls
     min_alpha: float = 0.5        # render pixels less opaque than this have no reliable depth
+    max_depth_spread: float = 0.02  # drop a render keypoint whose 5 x 5 depths span more than this share (0: off)
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 0
     max_image_pixels: int = DEFAULT_MAX_PIXELS  # larger query images are refused (0: no limit)
@@ -34,6 +36,8 @@ class RefineConfig:
     def __post_init__(self):
         if self.iterations < 1:
             raise InputError(f"--iterations {self.iterations} must be at least 1")
+        if not self.max_depth_spread >= 0:
+            raise InputError(f"--max-depth-spread {self.max_depth_spread} must be 0 (off) or more")
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -45,15 +49,41 @@ class RefineConfig:
         return PnPConfig(max_error=self.max_error, min_inliers=self.min_inliers, seed=self.seed)
 
 
+EDGE_RADIUS = 2  # the depth-spread window is (2 r + 1)^2 pixels about the keypoint's pixel
+
+
+def depth_spread(ij_M2: np.ndarray, depth_HW: np.ndarray, valid_HW: np.ndarray, radius: int = EDGE_RADIUS) -> np.ndarray:
+    """max/min - 1 of the valid rendered depths in the window about each pixel ``ij`` (x, y), clipped at the image
+    border: 0 on a smooth surface, large where the window straddles a depth edge (a silhouette before the
+    backdrop). Pixels with no reliable depth (``valid`` false) are left out; (M,)."""
+    h, w = depth_HW.shape
+    off = np.arange(-radius, radius + 1)
+    x = np.clip(ij_M2[:, 0, None, None] + off[None, None, :], 0, w - 1)
+    y = np.clip(ij_M2[:, 1, None, None] + off[None, :, None], 0, h - 1)
+    d, v = depth_HW[y, x], valid_HW[y, x]  # (M, 2r+1, 2r+1)
+    hi = np.where(v, d, -np.inf).max(axis=(1, 2))
+    lo = np.where(v, d, np.inf).min(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(lo > 0, hi / lo - 1.0, np.inf)
+
+
 def lift(kp_M2: np.ndarray, depth_HW: np.ndarray, alpha_HW: np.ndarray, K: np.ndarray, cam_from_world_34: np.ndarray,
-         min_alpha: float) -> tuple[np.ndarray, np.ndarray]:
-    """Render keypoints (pixel centres at +0.5) -> world points via the rendered depth: (X (M', 3), kept mask (M,))."""
+         min_alpha: float, max_depth_spread: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Render keypoints (pixel centres at +0.5) -> world points via the rendered depth: (X (M', 3), kept mask (M,)).
+
+    With ``max_depth_spread`` > 0 a keypoint on a depth edge is dropped too (``depth_spread`` above it): the
+    rendered depth there is an opacity-weighted blend of the two surfaces, a point on neither, and SIFT puts many
+    keypoints on silhouettes. Lifted, they pull PnP back toward the pose the render was made at (EXPERIMENTS.md,
+    "GS-CPR's depth edges"). ``refine_query`` lifts them all again when PnP fails without them."""
     h, w = depth_HW.shape
     ij = np.floor(kp_M2).astype(np.int64)
     inside = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
     ij = np.clip(ij, 0, [w - 1, h - 1])
     z = depth_HW[ij[:, 1], ij[:, 0]]
-    ok = inside & (alpha_HW[ij[:, 1], ij[:, 0]] >= min_alpha) & (z > 0)
+    valid_HW = (alpha_HW >= min_alpha) & (depth_HW > 0)
+    ok = inside & valid_HW[ij[:, 1], ij[:, 0]]
+    if max_depth_spread > 0 and ok.any():
+        ok[ok] = depth_spread(ij[ok], depth_HW, valid_HW) <= max_depth_spread
     uv1 = np.c_[kp_M2[ok], np.ones(ok.sum())]
     X_cam = (np.linalg.inv(K) @ uv1.T).T * z[ok, None]  # (M', 3)
     R, t = cam_from_world_34[:, :3], cam_from_world_34[:, 3]
@@ -73,8 +103,11 @@ def refine_query(g, rgb_HW3: np.ndarray, camera, pose_34: np.ndarray, cfg: Refin
         view = render(g, camera, pose, background=cfg.background)
         rendered = (np.clip(view.rgb_HW3, 0, 1) * 255 + 0.5).astype(np.uint8)
         kq, kr = matcher(rgb_HW3, rendered)
-        X, ok = lift(kr, view.depth_HW, view.alpha_HW, K, pose, cfg.min_alpha)
+        X, ok = lift(kr, view.depth_HW, view.alpha_HW, K, pose, cfg.min_alpha, cfg.max_depth_spread)
         r = solve(kq[ok], X, camera, cfg.pnp())
+        if not r.success and cfg.max_depth_spread > 0:  # too few off the edges (a small object): take them all
+            X, ok = lift(kr, view.depth_HW, view.alpha_HW, K, pose, cfg.min_alpha)
+            r = solve(kq[ok], X, camera, cfg.pnp())
         accepted = r.success
         if accepted:
             pose, last = r.cam_from_world, r

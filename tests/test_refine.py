@@ -45,6 +45,32 @@ def test_lift_inverts_projection():
     assert not ok.any()  # no depth there / outside the image
 
 
+def test_lift_drops_keypoints_on_a_depth_edge_when_told():
+    """A render of a plane at depth 2 with a nearer plane (depth 1) over columns 100-199: a keypoint within two
+    pixels of either silhouette has depths 1 and 2 in its 5 x 5 window (spread 1.0) and is dropped at
+    max_depth_spread 0.02, kept at 0 (the old lift); keypoints inside either plane, or by a pixel with no depth
+    (alpha 0: not an edge), are kept either way, and what is kept lifts to the same points."""
+    K = np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]])
+    pose = np.c_[np.eye(3), np.zeros(3)]
+    depth = np.full((240, 320), 2.0, np.float32)
+    depth[:, 100:200] = 1.0
+    alpha = np.ones_like(depth)
+    alpha[:, 300:] = 0.0  # no depth there
+    depth[:, 300:] = 0.0
+    xs = np.array([50.5, 98.5, 99.5, 101.5, 102.5, 150.5, 198.5, 201.5, 202.5, 298.5])
+    kp = np.c_[xs, np.full(len(xs), 120.5)]
+    edge = np.array([False, True, True, True, False, False, True, True, False, False])
+    spread = refine.depth_spread(np.floor(kp).astype(int), depth, alpha > 0.5)
+    assert np.allclose(spread, np.where(edge, 1.0, 0.0))
+    X0, ok0 = refine.lift(kp, depth, alpha, K, pose, 0.5)
+    X1, ok1 = refine.lift(kp, depth, alpha, K, pose, 0.5, max_depth_spread=0.02)
+    assert ok0.all() and np.array_equal(ok1, ~edge)
+    assert np.allclose(X1, X0[~edge])
+    assert np.array_equal(refine.lift(kp, depth, alpha, K, pose, 0.5, max_depth_spread=1.5)[1], ok0)
+    with pytest.raises(Exception, match="max-depth-spread"):
+        refine.RefineConfig(max_depth_spread=-1)
+
+
 def test_refine_shrinks_perturbed_errors(small_room, tmp_path):
     gt = read_poses(small_room / "gt_test.txt")
     write_poses(tmp_path / "pert.txt", perturb(gt, 5.0, 2.0))
