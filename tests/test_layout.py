@@ -52,7 +52,8 @@ def tiny_object(tmp_path_factory):
     return out
 
 
-def test_cli_train_takes_the_adaptive_layout_on_an_object_and_the_grid_in_a_room(tiny_object, tiny_synth, tmp_path):
+def test_cli_train_takes_the_adaptive_layout_on_an_object_and_the_grid_in_a_room(tiny_object, tiny_synth, tmp_path,
+                                                                                  monkeypatch):
     """With no --set point_layout a new run measures its scenes and says so; the object gets the adaptive layout
     and the start of that layout (the shipped object model), the room the grid and the default model, a mixed set
     the grid; --set, or a start named by --init-from, decides without measuring; --resume keeps the folder's
@@ -78,12 +79,16 @@ def test_cli_train_takes_the_adaptive_layout_on_an_object_and_the_grid_in_a_room
     points = {}
     grid_points = json.loads(shipped_model("default").with_suffix(".json").read_text())["model"]["num_points"]
     obj_points = json.loads(shipped_model("object").with_suffix(".json").read_text())["model"]["num_points"]
-    assert ADAPTIVE_POINTS < obj_points  # so that the counts below say which came from where
+    assert ADAPTIVE_POINTS == 1024 and obj_points == ADAPTIVE_POINTS  # the shipped start has the layout's count
+    out, layout, init = run([tiny_object], "obj_1k")
+    assert layout == "adaptive" and "point layout: adaptive, 1,024 scene points (half the Gaussians lie in" in out
+    assert points["obj_1k"] == 1024 and init == obj_start
+    adaptive = 640  # another count for the layout, so that the counts below say which came from where
+    monkeypatch.setattr("stages.training.layout.ADAPTIVE_POINTS", adaptive)
 
     out, layout, init = run([tiny_object], "obj")
-    assert layout == "adaptive" and "point layout: adaptive, 1,024 scene points (half the Gaussians lie in" in out
     assert init == obj_start and "starting from the shipped object model" in out  # its layout, another count
-    assert points["obj"] == ADAPTIVE_POINTS and f"adaptive, {ADAPTIVE_POINTS:,} scene points" in out
+    assert points["obj"] == adaptive and f"point layout: adaptive, {adaptive:,} scene points" in out
     out, _, _ = run([tiny_object], "obj", code=2)  # a folder that holds a run is refused before any measuring
     assert "holds a run already" in out and "point layout" not in out
     out, layout, init = run([tiny_synth], "room")
@@ -104,10 +109,10 @@ def test_cli_train_takes_the_adaptive_layout_on_an_object_and_the_grid_in_a_room
     out, layout, init = run([tiny_object], "counted", "--set", "num_points=500")  # a count given is kept
     assert layout == "adaptive" and points["counted"] == 500 and init == obj_start
     assert points["room"] == points["told"] == points["mixed"] == grid_points  # the grid keeps the preset's count
-    assert points["named_obj"] == obj_points and points["none"] == ADAPTIVE_POINTS
+    assert points["named_obj"] == obj_points and points["none"] == adaptive
     out, layout, init = run([tiny_object], "obj", "--resume", "--minutes", "0.05")
     assert layout == "adaptive" and "point layout" not in out and init == obj_start
-    assert points["obj"] == ADAPTIVE_POINTS  # the folder's count
+    assert points["obj"] == adaptive  # the folder's count
     out, layout, init = run([tiny_object], "told", "--resume", "--minutes", "0.05")  # not measured again (adaptive)
     assert layout == "grid" and "point layout" not in out and init == room_start
 
