@@ -2,8 +2,8 @@
 lift the render's keypoints with the rendered depth, and solve PnP + RANSAC again; ``iterations`` times.
 
 Render keypoints on a depth edge are left out (``max_depth_spread``; all are used again when PnP fails
-without them). An iteration whose PnP has fewer than ``min_inliers`` inliers keeps the previous pose. Each iteration is
-recorded per query: ``iter_cam_from_world (I, 3, 4)``, ``iter_num_matches``, ``iter_num_inliers``,
+without them). An iteration whose PnP has fewer than ``min_inliers`` inliers keeps the previous pose. Each
+iteration is recorded per query: ``iter_cam_from_world (I, 3, 4)``, ``iter_num_matches``, ``iter_num_inliers``,
 ``iter_accepted``. Input poses come from poses.h5 (cameras included) or any hloc poses.txt with a query list,
 so the poses of other localizers can be refined too.
 """
@@ -52,7 +52,8 @@ class RefineConfig:
 EDGE_RADIUS = 2  # the depth-spread window is (2 r + 1)^2 pixels about the keypoint's pixel
 
 
-def depth_spread(ij_M2: np.ndarray, depth_HW: np.ndarray, valid_HW: np.ndarray, radius: int = EDGE_RADIUS) -> np.ndarray:
+def depth_spread(ij_M2: np.ndarray, depth_HW: np.ndarray, valid_HW: np.ndarray,
+                 radius: int = EDGE_RADIUS) -> np.ndarray:
     """max/min - 1 of the valid rendered depths in the window about each pixel ``ij`` (x, y), clipped at the image
     border: 0 on a smooth surface, large where the window straddles a depth edge (a silhouette before the
     backdrop). Pixels with no reliable depth (``valid`` false) are left out; (M,)."""
