@@ -73,7 +73,12 @@ def parse_set(text: str | None) -> tuple[str | None, list]:
     if key not in fields or not values:
         raise SystemExit(f"--set: {text!r} is not KEY=V1,V2 with KEY one of {', '.join(fields)}")
     kind = type(getattr(RefineConfig(), key))
-    return key, [kind(v) for v in values.split(",")]
+    if kind not in (int, float, str):
+        raise SystemExit(f"--set: {key} is not a number or a word (it is a {kind.__name__})")
+    try:
+        return key, [kind(v) for v in values.split(",")]
+    except ValueError:
+        raise SystemExit(f"--set: {values!r} are not values of {key} ({kind.__name__})") from None
 
 
 def basin(scene: Path, out: Path, levels: list[tuple[float, float]], key: str | None, values: list,

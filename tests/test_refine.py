@@ -71,6 +71,34 @@ def test_lift_drops_keypoints_on_a_depth_edge_when_told():
         refine.RefineConfig(max_depth_spread=-1)
 
 
+def test_refine_basin_script_moves_poses_by_exactly_the_error_asked(tmp_path):
+    """scripts/refine_basin.py's start poses: the centre moved by T and the orientation turned by R, as
+    ``evaluate`` measures them; its option parsing refuses what it cannot use."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("refine_basin", Path(__file__).resolve().parents[1] / "scripts" / "refine_basin.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(3)
+    M = np.c_[rotmat_from_wxyz([0.9, 0.1, 0.3, 0.1]), [0.2, -0.1, 1.0]]
+    for shift, deg in ((0.05, 2.0), (0.3, 5.0), (0.0, 0.0)):
+        t, r = evaluate.pose_errors(mod.perturb(M, shift, deg, rng), M)
+        assert t == pytest.approx(shift, abs=1e-9) and r == pytest.approx(deg, abs=1e-6)
+    assert mod.parse_errors("0.05:2, 0.1:4") == [(0.05, 2.0), (0.1, 4.0)]
+    assert mod.parse_set("max_depth_spread=0,0.02") == ("max_depth_spread", [0.0, 0.02])
+    assert mod.parse_set("iterations=1,3") == ("iterations", [1, 3])
+    for bad in ("5cm", "0.05:-1"):
+        with pytest.raises(SystemExit, match="--errors"):
+            mod.parse_errors(bad)
+    for bad in ("nope=1", "background=0", "iterations=x"):
+        with pytest.raises(SystemExit, match="--set"):
+            mod.parse_set(bad)
+    poses = {"a/b.png": M}
+    mod.write_hloc_poses(poses, tmp_path / "p.txt")
+    assert np.allclose(read_poses(tmp_path / "p.txt")["a/b.png"].matrix(), M)
+
+
 def test_refine_shrinks_perturbed_errors(small_room, tmp_path):
     gt = read_poses(small_room / "gt_test.txt")
     write_poses(tmp_path / "pert.txt", perturb(gt, 5.0, 2.0))
