@@ -25,32 +25,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def rotation_about(axis: np.ndarray, deg: float) -> np.ndarray:
-    """Rodrigues: the rotation by ``deg`` degrees about the unit ``axis``."""
-    a = np.deg2rad(deg)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
-
-
 def perturb(cam_from_world_34: np.ndarray, shift: float, deg: float, rng: np.random.Generator) -> np.ndarray:
     """The pose with its camera centre moved by ``shift`` and its orientation turned by ``deg`` (both exact)."""
     R, t = cam_from_world_34[:, :3], cam_from_world_34[:, 3]
     centre = -R.T @ t
     u, axis = rng.normal(size=3), rng.normal(size=3)
-    R2 = rotation_about(axis / np.linalg.norm(axis), deg) @ R
+    from stages.geometry import rotmat_from_wxyz
+
+    half = np.deg2rad(deg) / 2
+    R2 = rotmat_from_wxyz([np.cos(half), *(np.sin(half) * axis / np.linalg.norm(axis))]) @ R
     c2 = centre + shift * u / np.linalg.norm(u)
     return np.c_[R2, -R2 @ c2]
-
-
-def write_hloc_poses(poses: dict[str, np.ndarray], path: Path) -> None:
-    from stages.geometry.poses import rigid_from_matrix
-
-    lines = []
-    for name, M in poses.items():
-        r = rigid_from_matrix(M)
-        q = np.asarray(r.rotation.quat)[[3, 0, 1, 2]]  # xyzw -> wxyz
-        lines.append(f"{name} {' '.join(f'{v:.12g}' for v in q)} {' '.join(f'{v:.12g}' for v in r.translation)}\n")
-    path.write_text("".join(lines))
 
 
 def parse_errors(text: str) -> list[tuple[float, float]]:
@@ -84,6 +69,7 @@ def parse_set(text: str | None) -> tuple[str | None, list]:
 def basin(scene: Path, out: Path, levels: list[tuple[float, float]], key: str | None, values: list,
           seed: int = 0, limit: int | None = None, quiet: bool = True) -> dict:
     from stages.evaluate import load_gt, pose_errors
+    from stages.geometry import rigid_from_matrix, write_poses
     from stages.pnp import read_results
     from stages.refine import RefineConfig, run
 
@@ -98,7 +84,7 @@ def basin(scene: Path, out: Path, levels: list[tuple[float, float]], key: str | 
     for shift, deg in levels:
         start = {n: perturb(gt[n], shift, deg, rng) for n in names}
         tag = f"t{shift:g}_r{deg:g}"
-        write_hloc_poses(start, out / f"{tag}_start.txt")
+        write_poses(out / f"{tag}_start.txt", {n: rigid_from_matrix(M) for n, M in start.items()})
         level = {"shift": shift, "deg": deg, "runs": []}
         for value in values:
             cfg = RefineConfig(**({key: value} if key else {}))

@@ -94,9 +94,6 @@ def test_refine_basin_script_moves_poses_by_exactly_the_error_asked(tmp_path):
     for bad in ("nope=1", "background=0", "iterations=x"):
         with pytest.raises(SystemExit, match="--set"):
             mod.parse_set(bad)
-    poses = {"a/b.png": M}
-    mod.write_hloc_poses(poses, tmp_path / "p.txt")
-    assert np.allclose(read_poses(tmp_path / "p.txt")["a/b.png"].matrix(), M)
 
 
 def test_refine_shrinks_perturbed_errors(small_room, tmp_path):
