@@ -19,6 +19,9 @@ def pnp_cmd(
                                               "auto, 6 network pixels times the query's resize factor, 8 for a "
                                               "coarse-only model; 8 px for matches without a network size)."),
     min_inliers: int = typer.Option(6, help="Fewer inliers than this is a failure."),
+    min_trials: int = typer.Option(1_000, help="RANSAC iterations at least, before its confidence may stop it "
+                                   "(pycolmap's own 100 stops on a random one of a network's near-equal consensus "
+                                   "sets; EXPERIMENTS.md)."),
     max_trials: int = typer.Option(10_000, help="RANSAC iterations at most."),
     seed: int = typer.Option(0, help="RANSAC seed (results are deterministic)."),
     overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
@@ -28,7 +31,8 @@ def pnp_cmd(
 
     from .console import err, kv_table, print_json, progress_bar
 
-    cfg = pnp.PnPConfig(max_error=max_error, min_inliers=min_inliers, max_num_trials=max_trials, seed=seed)
+    cfg = pnp.PnPConfig(max_error=max_error, min_inliers=min_inliers, min_num_trials=min_trials,
+                         max_num_trials=max_trials, seed=seed)
     with progress_bar("solving poses", enabled=not quiet) as update:
         path = pnp.run(cfg, matches, output, poses_txt, overwrite=overwrite, progress=update)
     s = pnp.summary(path)

@@ -10,6 +10,13 @@ is placed to within a few network pixels, so the threshold is ``AUTO_NET_PX`` ne
 with a fine level, 8 = one coarse cell for a coarse-only model) times the query's resize factor (the larger of
 width and height), e.g. 12 px for a 640 x 480 photo matched at 320 x 240; matches without a network size
 (ground-truth or external ones) get ``DEFAULT_MAX_ERROR``.
+
+RANSAC draws at least ``min_num_trials`` = 1,000 samples before its confidence may stop it. With ~40 % inliers
+the 99.999 % confidence stops pycolmap's P3P after ~170 samples, and a network's matches hold many near-equal
+consensus sets (neighbour-cell matches displaced along the same direction), so which one an early stop lands on
+is a coin toss: over 570 held-out object views (30 learning-curve snapshots) 1,000 samples at least localized
+335-338 within 5 cm/5 deg against 314-323 with pycolmap's 100, over three seeds each, for 48 against 30 ms a
+query (EXPERIMENTS.md, "RANSAC stops too early").
 """
 from __future__ import annotations
 
@@ -38,7 +45,7 @@ class PnPConfig:
     max_error: float | None = None  # RANSAC inlier threshold, original-image pixels (None: auto, see above)
     min_inlier_ratio: float = 0.01
     confidence: float = 0.99999
-    min_num_trials: int = 100
+    min_num_trials: int = 1_000  # see the module docstring: fewer lands on a random one of near-equal consensus sets
     max_num_trials: int = 10_000
     min_matches: int = 4
     min_inliers: int = 6
@@ -48,6 +55,8 @@ class PnPConfig:
     def __post_init__(self):
         if self.max_error is not None and self.max_error <= 0:
             raise InputError(f"--max-error {self.max_error} must be positive")
+        if not 1 <= self.min_num_trials <= self.max_num_trials:
+            raise InputError(f"--min-trials {self.min_num_trials} must be between 1 and --max-trials {self.max_num_trials}")
         if self.min_matches < 4:
             raise InputError("PnP needs at least 4 matches (min_matches >= 4)")
 

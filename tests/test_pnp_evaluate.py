@@ -72,6 +72,36 @@ def test_pnp_garbage_fails_without_a_pose(tmp_path, rng):
     assert not r["success"] and r["cam_from_world"] is None and r["reason"]
 
 
+def test_pnp_draws_the_ransac_samples_it_is_told(tmp_path, rng, monkeypatch):
+    """RANSAC runs at least 1,000 samples by default (pycolmap's 100 stopped on a random one of a network's
+    near-equal consensus sets); --min-trials reaches pycolmap, and a minimum above the maximum is refused."""
+    from typer.testing import CliRunner
+
+    from gsvisloc_cli.app import app
+
+    seen = []
+    real = pycolmap.estimate_and_refine_absolute_pose
+
+    def spy(points2D, points3D, camera, est, ref):
+        seen.append((est.ransac.min_num_trials, est.ransac.max_num_trials))
+        return real(points2D, points3D, camera, est, ref)
+
+    monkeypatch.setattr(pycolmap, "estimate_and_refine_absolute_pose", spy)
+    cam = parse_camera(CAM)
+    X = scene_points(rng, 60)
+    uv, _ = project(cam, rigid_from_wxyz_t([1, 0, 0, 0], [0, 0, 0]), X)
+    m = write_matches(tmp_path / "m.h5", {"q.png": (uv, X, cam)})
+    res = pnp.read_results(pnp.run(pnp.PnPConfig(), m, tmp_path / "p.h5"))
+    assert res["q.png"]["success"] and seen == [(1000, 10_000)]
+    runner = CliRunner()
+    r = runner.invoke(app, ["pnp", str(m), "-o", str(tmp_path / "p2.h5"), "--min-trials", "300", "-q"])
+    assert r.exit_code == 0, r.output
+    assert seen[-1] == (300, 10_000)
+    r = runner.invoke(app, ["pnp", str(m), "-o", str(tmp_path / "p3.h5"), "--min-trials", "20000", "-q"])
+    assert r.exit_code == 2 and "--min-trials 20000" in r.stderr, r.output
+    assert not (tmp_path / "p3.h5").exists()
+
+
 def _rot_about_axis(deg, axis):
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
     return rotmat_from_wxyz([np.cos(np.radians(deg) / 2), *(np.sin(np.radians(deg) / 2) * axis)])
