@@ -6,8 +6,8 @@ from typing import List, Optional
 
 import typer
 
-from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, SceneSamplesOpt, app, guarded,
-                  parse_image_size, query_set)
+from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, SceneSamplesOpt,
+                  ThresholdOpt, app, guarded, parse_image_size, query_set)
 from .weights import resolve_model
 
 
@@ -24,7 +24,7 @@ def localize_cmd(
                                                                      "NAME.json; default: the shipped model)."),
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (every stage's artifact, poses.txt)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations (0: PnP poses only)."),
-    threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
+    threshold: Optional[float] = ThresholdOpt,
     fine_readout: Optional[str] = typer.Option(None, "--fine-readout", help="A fine match's position: mean (the "
                                                "heatmap's expectation) or peak (near its maximum); default: the "
                                                "model's."),

@@ -6,8 +6,8 @@ from typing import Optional
 
 import typer
 
-from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, SceneSamplesOpt, app, guarded,
-                  parse_image_size, query_set)
+from .app import (DebugOpt, DeviceOpt, JsonOpt, MaxPixelsOpt, OverwriteOpt, QuietOpt, SceneSamplesOpt,
+                  ThresholdOpt, app, guarded, parse_image_size, query_set)
 from .weights import resolve_model
 
 ModelOpt = typer.Option(None, "--model", "-m", help="Model checkpoint: NAME.safetensors with NAME.json beside it "
@@ -60,7 +60,7 @@ def match_cmd(
     images: Optional[Path] = typer.Option(None, "--images", help="Folder the query names are relative to."),
     model: Optional[Path] = ModelOpt,
     output: Path = typer.Option(..., "--output", "-o", help="The matches.h5 to write (resumable)."),
-    threshold: Optional[float] = typer.Option(None, help="Coarse confidence threshold (default: the model's)."),
+    threshold: Optional[float] = ThresholdOpt,
     fine_readout: Optional[str] = typer.Option(None, "--fine-readout", help="A fine match's position: mean (the "
                                                "heatmap's expectation) or peak (near its maximum); default: the "
                                                "model's."),

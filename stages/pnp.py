@@ -56,7 +56,8 @@ class PnPConfig:
         if self.max_error is not None and self.max_error <= 0:
             raise InputError(f"--max-error {self.max_error} must be positive")
         if not 1 <= self.min_num_trials <= self.max_num_trials:
-            raise InputError(f"--min-trials {self.min_num_trials} must be between 1 and --max-trials {self.max_num_trials}")
+            raise InputError(f"--min-trials {self.min_num_trials} must be between 1 and --max-trials "
+                             f"{self.max_num_trials}")
         if self.min_matches < 4:
             raise InputError("PnP needs at least 4 matches (min_matches >= 4)")
 
