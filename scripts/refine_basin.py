@@ -75,8 +75,9 @@ def basin(scene: Path, out: Path, levels: list[tuple[float, float]], key: str | 
 
     gt = load_gt(scene / "gt_test.txt")
     names = sorted(gt)[:limit] if limit else sorted(gt)
+    wanted = set(names)
     queries = [line for line in (scene / "queries_with_intrinsics.txt").read_text().splitlines()
-               if line.split(" ", 1)[0] in set(names)]
+               if line.split(" ", 1)[0] in wanted]
     out.mkdir(parents=True, exist_ok=True)
     (out / "queries.txt").write_text("\n".join(queries) + "\n")
     rng = np.random.default_rng(seed)
