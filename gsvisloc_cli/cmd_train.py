@@ -32,7 +32,9 @@ def train_cmd(
     augment: Optional[float] = typer.Option(None, help="Probability of a geometric augmentation per view (zoom "
                                                        "up to 1.3, in-plane rotation up to 10 deg; default "
                                                        "0: not shown to pay within 30 minutes, EXPERIMENTS.md)."),
-    image_size: Optional[str] = typer.Option(None, help="Training resolution WxH (default: the preset's)."),
+    image_size: Optional[str] = typer.Option(None, help="Training resolution WxH; the model records it and "
+                                    "localize queries at it (default: the recipe's, cpu 256x192 for a room, 320x240 "
+                                    "for an object (the adaptive point layout), paper 480x480)."),
     fine: bool = typer.Option(True, "--fine/--no-fine", help="Train the fine level (the paper skips it for multi/cross; "
                                                              "the untrained fine heads stay in the model)."),
     coarse_only: bool = typer.Option(False, "--coarse-only", help="Ablation: a model without the fine level (no fine "
@@ -120,6 +122,10 @@ def train_cmd(
     train_config(None)  # the training settings' own checks come before any scene is read
     model_config, init_path, init_digest, lines = resolve_model(preset, model_set, arch, init_from, scenes, saved,
                                                                 backbone_weights)
+    size_note = _recipe_size(preset, model_config, train_set, recorded, (w, h))
+    if size_note is not None:
+        w, h, line = size_note
+        lines.append(line)
     cfg = train_config(init_digest)
     rank, world = init_distributed(resolve_device(device))
     quiet = quiet or rank != 0  # under torchrun only rank 0 talks
@@ -164,6 +170,27 @@ def train_cmd(
         print_json(result)
     if result["stopped"].startswith("signal"):  # stopped by SIGINT/SIGTERM with a checkpoint: 128 + signal
         raise typer.Exit(128 + int(result["stopped"].split()[1]))
+
+
+def _recipe_size(preset: str, model_config, train_set: dict, recorded: dict | None,
+                 given: tuple) -> tuple | None:
+    """The training size of a run not told one (--image-size, --set image_width/image_height): a resumed run keeps
+    the one its folder recorded (None in a folder made before the recipe had one: the preset model's, as it then
+    trained); a new one takes the recipe's for its model's point layout (stages/training/config.py: IMAGE_SIZES).
+    -> (width, height, the line to print), or None when the run was told one or the recipe has none."""
+    if given != (None, None) or {"image_width", "image_height"} & set(train_set):
+        return None
+    if recorded is not None:
+        return recorded.get("image_width"), recorded.get("image_height"), None
+    from stages.nets.config import preset as model_preset
+    from stages.training.config import recipe_image_size
+
+    layout = (model_config or model_preset(preset)).point_layout
+    size = recipe_image_size(preset, layout)
+    if size is None:
+        return None
+    return (*size, f"training at {size[0]}x{size[1]}, the {preset} recipe's size for the {layout} layout "
+                   "(--image-size overrides; localize queries the model at it)")
 
 
 def _parse_settings(items: list[str]) -> tuple[dict, dict]:

@@ -40,11 +40,12 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
     a second Trainer does not redo them. ``settings``: (training, model) settings on top of the cpu preset's, as
     ``gsvisloc train --set`` takes. The run starts where ``gsvisloc train`` would (``--init-from auto``: the
     shipped model when the architecture is its, after the point layout the scene takes), so that what the recipe
-    resolves from the start (the frozen first KPConv stage) is what is timed."""
+    resolves from the start (the frozen first KPConv stage, the training size of the layout) is what is timed."""
     from pathlib import Path
 
     from gsvisloc_cli.cmd_train import resolve_model
-    from stages.training.config import TrainConfig
+    from stages.nets.config import preset as model_preset
+    from stages.training.config import TrainConfig, recipe_image_size
     from stages.training.loop import Trainer
 
     model_set = {**settings[1], **({} if gaussians is None else dict(num_gaussians=gaussians))}
@@ -53,7 +54,11 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
     for line in lines:
         if line and (init_path is None or line.startswith("point layout")):
             print(f"({settings}: {line})", file=sys.stderr)
-    cfg = TrainConfig.for_preset("cpu", minutes=30, init_from=digest, **settings[0])
+    train_set = dict(settings[0])
+    if not {"image_width", "image_height"} & set(train_set):  # the recipe's size for the layout, as train takes
+        size = recipe_image_size("cpu", (mcfg or model_preset("cpu")).point_layout)
+        train_set.update(image_width=size[0], image_height=size[1])
+    cfg = TrainConfig.for_preset("cpu", minutes=30, init_from=digest, **train_set)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tr = Trainer(cfg, [scene], run_dir, model_config=mcfg, init_from=init_path)
@@ -115,10 +120,11 @@ def bench_train_step(args) -> str:
     if not variants:
         cols.append(("computed at every step", False, ({}, {})))
     with tempfile.TemporaryDirectory() as run_dir:
-        rows = time_interleaved([make_timed_trainer(args.scene, args.train_gaussians, reuse, run_dir, st)
-                                 for _, reuse, st in cols], steps)
+        trainers = [make_timed_trainer(args.scene, args.train_gaussians, reuse, run_dir, st) for _, reuse, st in cols]
+        (w, h), batch = trainers[0][0].net_wh, trainers[0][0].cfg.batch_size
+        rows = time_interleaved(trainers, steps)
     n = rows[0][2]
-    out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch 4 at 320x240, "
+    out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch {batch} at {w}x{h} (the default column), "
            f"{torch.get_num_threads()} threads (median of steps 3-{steps}, the columns' steps interleaved, seconds)", "",
            "| part | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for key, label in PARTS:

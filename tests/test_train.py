@@ -641,6 +641,42 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     assert json.loads((tmp_path / "none" / "last.json").read_text())["train"]["config"]["init_from"] is None
 
 
+def test_cli_trains_at_the_recipes_size_for_the_layout_and_a_resumed_run_keeps_its_own(tiny_synth, tmp_path):
+    """With no --image-size the cpu recipe trains a room (the grid) at 256x192 and an object (the adaptive layout)
+    at 320x240, says so, and the model records it (localize queries at it); --image-size overrides; a resumed run
+    keeps what its folder recorded, the preset model's 320x240 in a folder made before the recipe had a size."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from gsvisloc_cli.app import app
+
+    def train(name, *flags):
+        r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / name), "--minutes",
+                                     "0", *flags])
+        assert r.exit_code == 0, r.output
+        meta = json.loads((tmp_path / name / "last.json").read_text())
+        return r.output, (meta["model"]["image_width"], meta["model"]["image_height"]), meta
+
+    out, size, meta = train("room")
+    assert size == (256, 192) and "training at 256x192, the cpu recipe's size for the grid layout" in out
+    assert (meta["train"]["config"]["image_width"], meta["train"]["config"]["image_height"]) == (256, 192)
+    out, size, _ = train("object", "--set", "point_layout=adaptive")
+    assert size == (320, 240) and "for the adaptive layout" in out
+    out, size, _ = train("told", "--image-size", "160x120")
+    assert size == (160, 120) and "recipe's size" not in out
+    out, size, _ = train("room", "--minutes", "0.05", "--resume")
+    assert size == (256, 192) and "recipe's size" not in out
+    # a folder of the recipe before it had a size: its config recorded none and its model the preset's 320x240
+    path = tmp_path / "told" / "last.json"
+    meta = json.loads(path.read_text())
+    meta["train"]["config"].update(image_width=None, image_height=None)
+    meta["model"].update(image_width=320, image_height=240)
+    path.write_text(json.dumps(meta))
+    out, size, meta = train("told", "--minutes", "0.05", "--resume")
+    assert size == (320, 240) and meta["train"]["config"]["image_width"] is None
+
+
 def test_several_scenes_every_view_once_per_epoch_in_one_scene_batches(tiny_synth, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -8,9 +8,9 @@ from ..errors import InputError
 MODES = ("single", "multi", "cross")
 
 # The training recipe of each preset (issue 13, EXPERIMENTS.md). ``cpu`` is the recipe chosen from the runs there, for
-# 2 CPU cores: batch 4 at the preset's 320 x 240, Adam 1e-3 (3e-4 learnt much less in 30 minutes) with warm-up and
-# cosine decay over the run's --minutes (or epochs), soft neighbour targets of sigma 2 px (4 was behind on a room and
-# the orbit object at equal steps), the fine level trained by a cross-entropy
+# 2 CPU cores: batch 4 at 256 x 192 for a room, 320 x 240 for an object (IMAGE_SIZES), Adam 1e-3 (3e-4 learnt much
+# less in 30 minutes) with warm-up and cosine decay over the run's --minutes (or epochs), soft neighbour targets of
+# sigma 2 px (4 was behind on a room and the orbit object at equal steps), the fine level trained by a cross-entropy
 # on its heatmap (F1: PnP ahead of LoFTR's loss on the same views; geometric augmentation and dustbin
 # negatives exist; neither was shown to pay within 30 minutes, dustbins measurably slowed learning:
 # EXPERIMENTS.md); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4):
@@ -21,6 +21,20 @@ RECIPES = {
     "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0,
                   fine_target="l2", freeze_scene_stage0=False),
 }
+# The cpu recipe's training resolution by the run's point layout (the model records it, and localize queries at it):
+# a room (the grid) trains at 256 x 192, where at 320 x 240 a last-stage point's voxel covers more coarse cells that
+# look alike. At 30 minutes, 256 x 192 against 320 x 240 before refinement: room109 (close-ups) 63 % on each of two
+# seeds against 42-47 %, room108 100 % / 1.9 cm against 100 % / 2.2 cm, and ahead at 15 minutes on both; 0.78x the
+# time per step on a room (EXPERIMENTS.md, "H-I"). An object (the adaptive layout) keeps 320 x 240: on obj105 256 x 192 was ahead at 30
+# minutes (95 against 84 %) and behind at 15 (11 against 42 %), so not shown to pay.
+IMAGE_SIZES = {"cpu": {"grid": (256, 192), "adaptive": (320, 240)}}
+
+
+def recipe_image_size(preset: str, point_layout: str) -> tuple[int, int] | None:
+    """The recipe's training (width, height) for a model of ``point_layout``, or None: the model preset's."""
+    return IMAGE_SIZES.get(preset, {}).get(point_layout)
+
+
 # The cpu recipe's first KPConv stage is frozen when a run fine-tunes (freeze_scene_stage0 None, auto): level with
 # training it at equal steps on room104, ahead on room105, 0.81x the time per step (EXPERIMENTS.md); from random
 # weights it trains.
