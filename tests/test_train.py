@@ -651,9 +651,9 @@ def test_cli_trains_at_the_recipes_size_for_the_layout_and_a_resumed_run_keeps_i
 
     from gsvisloc_cli.app import app
 
-    def train(name, *flags):
+    def train(name, *flags, minutes="0"):
         r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / name), "--minutes",
-                                     "0", *flags])
+                                     minutes, *flags])
         assert r.exit_code == 0, r.output
         meta = json.loads((tmp_path / name / "last.json").read_text())
         return r.output, (meta["model"]["image_width"], meta["model"]["image_height"]), meta
@@ -665,7 +665,7 @@ def test_cli_trains_at_the_recipes_size_for_the_layout_and_a_resumed_run_keeps_i
     assert size == (320, 240) and "for the adaptive layout" in out
     out, size, _ = train("told", "--image-size", "160x120")
     assert size == (160, 120) and "recipe's size" not in out
-    out, size, _ = train("room", "--minutes", "0.05", "--resume")
+    out, size, _ = train("room", "--resume", minutes="0.05")
     assert size == (256, 192) and "recipe's size" not in out
     # a folder of the recipe before it had a size: its config recorded none and its model the preset's 320x240
     path = tmp_path / "told" / "last.json"
@@ -673,7 +673,7 @@ def test_cli_trains_at_the_recipes_size_for_the_layout_and_a_resumed_run_keeps_i
     meta["train"]["config"].update(image_width=None, image_height=None)
     meta["model"].update(image_width=320, image_height=240)
     path.write_text(json.dumps(meta))
-    out, size, meta = train("told", "--minutes", "0.05", "--resume")
+    out, size, meta = train("told", "--resume", minutes="0.05")
     assert size == (320, 240) and meta["train"]["config"]["image_width"] is None
 
 

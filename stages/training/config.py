@@ -24,9 +24,10 @@ RECIPES = {
 # The cpu recipe's training resolution by the run's point layout (the model records it, and localize queries at it):
 # a room (the grid) trains at 256 x 192, where at 320 x 240 a last-stage point's voxel covers more coarse cells that
 # look alike. At 30 minutes, 256 x 192 against 320 x 240 before refinement: room109 (close-ups) 63 % on each of two
-# seeds against 42-47 %, room108 100 % / 1.9 cm against 100 % / 2.2 cm, and ahead at 15 minutes on both; 0.76x the
-# time per step on a room (bench.py train-step) (EXPERIMENTS.md, "H-I"). An object (the adaptive layout) keeps 320 x 240: on obj105 256 x 192 was ahead at 30
-# minutes (95 against 84 %) and behind at 15 (11 against 42 %), so not shown to pay.
+# seeds against 42-47 %, room108 100 % / 1.9 cm against 100 % / 2.2 cm, and ahead at 15 minutes on both, at 0.76x
+# the time per step (bench.py train-step; EXPERIMENTS.md, "H-I" and "2026-12-21"). An object (the adaptive layout)
+# keeps 320 x 240: on obj105 256 x 192 was ahead at 30 minutes (95 against 84 %), behind at 15 (11 against 42 %) and
+# no faster a step, so not shown to pay.
 IMAGE_SIZES = {"cpu": {"grid": (256, 192), "adaptive": (320, 240)}}
 
 
