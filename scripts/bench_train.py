@@ -43,9 +43,8 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
     resolves from the start (the frozen first KPConv stage, the training size of the layout) is what is timed."""
     from pathlib import Path
 
-    from gsvisloc_cli.cmd_train import resolve_model
-    from stages.nets.config import preset as model_preset
-    from stages.training.config import TrainConfig, recipe_image_size
+    from gsvisloc_cli.cmd_train import _recipe_size, resolve_model
+    from stages.training.config import TrainConfig
     from stages.training.loop import Trainer
 
     model_set = {**settings[1], **({} if gaussians is None else dict(num_gaussians=gaussians))}
@@ -55,8 +54,8 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
         if line and (init_path is None or line.startswith("point layout")):
             print(f"({settings}: {line})", file=sys.stderr)
     train_set = dict(settings[0])
-    if not {"image_width", "image_height"} & set(train_set):  # the recipe's size for the layout, as train takes
-        size = recipe_image_size("cpu", (mcfg or model_preset("cpu")).point_layout)
+    size = _recipe_size("cpu", mcfg, train_set, None, (None, None))  # the layout's size, as train takes it
+    if size is not None:
         train_set.update(image_width=size[0], image_height=size[1])
     cfg = TrainConfig.for_preset("cpu", minutes=30, init_from=digest, **train_set)
     with warnings.catch_warnings():
