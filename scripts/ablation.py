@@ -64,7 +64,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--preset", default="cpu", help="model preset (cpu or paper)")
     ap.add_argument("--epochs", type=int, default=100, help="epochs per model")
     ap.add_argument("--minutes", type=float, default=None, help="training minutes per model (over every rerun)")
-    ap.add_argument("--image-size", default=None, help="training resolution WxH (default: the recipe's, as train takes it)")
+    ap.add_argument("--image-size", default=None,
+                    help="training resolution WxH (default: the recipe's, as train takes it)")
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--seed", type=int, default=0)

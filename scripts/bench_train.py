@@ -123,8 +123,8 @@ def bench_train_step(args) -> str:
         (w, h), batch = trainers[0][0].net_wh, trainers[0][0].cfg.batch_size
         rows = time_interleaved(trainers, steps)
     n = rows[0][2]
-    out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch {batch} at {w}x{h} (the default column), "
-           f"{torch.get_num_threads()} threads (median of steps 3-{steps}, the columns' steps interleaved, seconds)", "",
+    out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch {batch} at {w}x{h} (the default "
+           f"column), {torch.get_num_threads()} threads (median of steps 3-{steps}, the columns' steps interleaved, seconds)", "",
            "| part | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for key, label in PARTS:
         out.append(f"| {label} | " + " | ".join(f"{r[1].get(key, 0):.3f}" for r in rows) + " |")
