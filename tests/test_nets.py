@@ -446,6 +446,35 @@ def test_aligner_with_separate_weights_gives_the_scene_stream_its_own_layers():
     assert cfg.to_json()["attn_shared"] is False and "attn_shared" not in ModelConfig().to_json()
     assert ModelConfig.from_json(cfg.to_json()) == cfg
 
+
+@pytest.mark.parametrize("pairs,backend", [(1, "linear"), (2, "mixed")])
+def test_scene_self_attention_runs_once_for_views_that_share_the_scene_with_the_same_values_and_gradients(
+        pairs, backend, monkeypatch):
+    from stages.nets import attention
+
+    torch.manual_seed(0)
+    al = Aligner(16, 2, pairs, backend).double()  # float64: the sums' order differs, not their terms
+    img, pts = torch.randn(3, 15, 16, dtype=torch.float64), torch.randn(1, 9, 16, dtype=torch.float64)
+    w = al.layers[0].q.weight
+
+    def run(scene):
+        al.zero_grad()
+        a, b = al(img, scene)
+        ((a ** 2).sum() + (b * torch.arange(b.numel()).view_as(b)).sum()).backward()
+        return a, b, w.grad.clone()
+
+    calls = []
+    real = attention.AttentionLayer.forward
+    monkeypatch.setattr(attention.AttentionLayer, "forward", lambda self, x, s: calls.append(len(x)) or real(self, x, s))
+    a0, b0, g0 = run(pts.expand(3, -1, -1).contiguous())  # three copies in memory: each computed
+    n0, calls[:] = list(calls), []
+    a1, b1, g1 = run(pts.expand(3, -1, -1))  # one tensor three times: the scene's first self layer once
+    assert n0[:2] == [3, 3] and calls[:2] == [3, 1]  # the image's self layer (3 views), then the scene's
+    assert calls[2:] == n0[2:]  # after a cross layer the views' scene tokens differ: each its own
+    torch.testing.assert_close(a1, a0)
+    torch.testing.assert_close(b1, b0)
+    torch.testing.assert_close(g1, g0)
+
 @pytest.mark.parametrize("name", ["cpu", "paper"])
 def test_block_shapes_for_presets(name):
     cfg = small(preset(name))

@@ -91,6 +91,16 @@ def layer_backend(backend: str, i: int) -> str:
     return backend
 
 
+def _self_once(layer: AttentionLayer, x_BSC: torch.Tensor) -> torch.Tensor:
+    """``layer(x, x)``, computed once when the batch holds one tensor B times (an ``expand``: the scene tokens
+    of B views of one scene before the first cross layer) and expanded again: the same values and gradients,
+    for 1/B of the work (a training step's scene self-attention ran 4 times over the same 2,048 tokens)."""
+    if x_BSC.shape[0] > 1 and x_BSC.stride(0) == 0:
+        one = x_BSC[:1]
+        return layer(one, one).expand_as(x_BSC)
+    return layer(x_BSC, x_BSC)
+
+
 class Aligner(nn.Module):
     """``pairs`` x (self, cross) layers over image tokens (B, L, C) and scene tokens (B, S, C). With
     ``shared`` (the first design) both streams go through the same layers; otherwise the scene stream has its
@@ -108,7 +118,7 @@ class Aligner(nn.Module):
     def forward(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         for i, (layer, layer3d) in enumerate(zip(self.layers, self.layers3d or self.layers)):
             if i % 2 == 0:  # self
-                img_BLC, pts_BSC = layer(img_BLC, img_BLC), layer3d(pts_BSC, pts_BSC)
+                img_BLC, pts_BSC = layer(img_BLC, img_BLC), _self_once(layer3d, pts_BSC)
             else:  # cross: both sides read the other's features from before this layer
                 img_BLC, pts_BSC = layer(img_BLC, pts_BSC), layer3d(pts_BSC, img_BLC)
         return img_BLC, pts_BSC
