@@ -1,8 +1,10 @@
 """``bench.py train-step``: where a training step's time goes (the cpu preset's recipe, one scene).
 
-Times each part of ``Trainer.train_step`` by wrapping the model's stages and the backward pass, with the scene
-encoder's reuse of the scene geometry on (as training runs) and off (every step computes it again, the frozen first
-stage's output included), or with the given ``--variant`` settings. Every column starts where ``gsvisloc train``
+Times each part of ``Trainer.train_step`` by wrapping the model's stages and the backward pass, as training runs and
+with each of its two exact shortcuts off: the scene encoder's reuse of the scene geometry (off: every step computes
+it again, the frozen first stage's output included) and the scene stream's first self-attention layer computed once
+for the step's views (off: once per view, as before ``stages.nets.attention._self_once``); or with the given
+``--variant`` settings. Every column starts where ``gsvisloc train``
 would, and the columns' steps are interleaved; every column's Trainer is held at once (memory grows with them).
 """
 from __future__ import annotations
@@ -34,7 +36,7 @@ def _wrap(obj, name: str, label: str, times: dict) -> None:
 
 
 def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: str,
-                       settings: tuple[dict, dict] = ({}, {})) -> tuple[object, dict]:
+                       settings: tuple[dict, dict] = ({}, {}), self_once: bool = True) -> tuple[object, dict]:
     """A Trainer whose model stages and optimizer step record their seconds into the returned dict (the backward is
     recorded by :func:`time_interleaved`). ``run_dir`` keeps the depth maps rendered for the ground truth, so that
     a second Trainer does not redo them. ``settings``: (training, model) settings on top of the cpu preset's, as
@@ -64,11 +66,28 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
     m, times = tr.model, collections.defaultdict(list)
     if not reuse:
         m._geometry_cache = lambda scene_in, feats: {}  # a fresh cache at every call: nothing reused
+    if not self_once:
+        tr.train_step = _self_per_view(tr.train_step)
     for obj, name, label in ((m, "encode_scene", "encode_scene"), (m.image_encoder, "forward", "image"),
                              (m.aligner, "forward", "aligner"), (m.coarse, "log_confidence", "coarse"),
                              (m.fine, "heatmap", "fine"), (tr.opt, "step", "step")):
         _wrap(obj, name, label, times)
     return tr, times
+
+
+def _self_per_view(train_step):
+    """``train_step`` with the scene's first self-attention layer run once per view of the step."""
+    from stages.nets import attention
+
+    def step(*a, **k):
+        once = attention._self_once
+        attention._self_once = lambda layer, x: layer(x, x)
+        try:
+            return train_step(*a, **k)
+        finally:
+            attention._self_once = once
+
+    return step
 
 
 def time_interleaved(trainers: list[tuple[object, dict]], steps: int) -> list[tuple[float, dict, int]]:
@@ -115,11 +134,14 @@ def bench_train_step(args) -> str:
     steps = max(args.repeat, 3) + 2
     load0 = os.getloadavg()[0]
     variants = [(v, _parse_settings(v.split(","))) for v in args.variant or []]
-    cols = [("scene geometry reused (training)", True, ({}, {}))] + [(f"`{v}`", True, st) for v, st in variants]
+    # (label, geometry reused, scene self layer once, settings)
+    cols = [("as training runs", True, True, ({}, {}))] + [(f"`{v}`", True, True, st) for v, st in variants]
     if not variants:
-        cols.append(("computed at every step", False, ({}, {})))
+        cols += [("geometry computed at every step", False, True, ({}, {})),
+                 ("scene self layer once per view", True, False, ({}, {}))]
     with tempfile.TemporaryDirectory() as run_dir:
-        trainers = [make_timed_trainer(args.scene, args.train_gaussians, reuse, run_dir, st) for _, reuse, st in cols]
+        trainers = [make_timed_trainer(args.scene, args.train_gaussians, reuse, run_dir, st, once)
+                    for _, reuse, once, st in cols]
         (w, h), batch = trainers[0][0].net_wh, trainers[0][0].cfg.batch_size
         rows = time_interleaved(trainers, steps)
     n = rows[0][2]
@@ -129,7 +151,6 @@ def bench_train_step(args) -> str:
     for key, label in PARTS:
         out.append(f"| {label} | " + " | ".join(f"{r[1].get(key, 0):.3f}" for r in rows) + " |")
     out.append("| **whole step** | " + " | ".join(f"**{r[0]:.3f}**" for r in rows) + " |")
-    if variants:
-        out.append("| vs the default | " + " | ".join(f"{r[0] / rows[0][0]:.2f}x" for r in rows) + " |")
+    out.append("| vs the first column | " + " | ".join(f"{r[0] / rows[0][0]:.2f}x" for r in rows) + " |")
     out += ["", f"1-minute load average before / after: {load0:.2f} / {os.getloadavg()[0]:.2f}."]
     return "\n".join(out)
