@@ -4,8 +4,8 @@ Times each part of ``Trainer.train_step`` by wrapping the model's stages and the
 with each of its two exact shortcuts off: the scene encoder's reuse of the scene geometry (off: every step computes
 it again, the frozen first stage's output included) and the scene stream's first self-attention layer computed once
 for the step's views (off: once per view, as before ``stages.nets.attention._self_once``); or with the given
-``--variant`` settings. Every column starts where ``gsvisloc train``
-would, and the columns' steps are interleaved; every column's Trainer is held at once (memory grows with them).
+``--variant`` settings. Every column starts where ``gsvisloc train`` would, and the columns' steps are interleaved;
+every column's Trainer is held at once (memory grows with them).
 """
 from __future__ import annotations
 
@@ -145,8 +145,9 @@ def bench_train_step(args) -> str:
         (w, h), batch = trainers[0][0].net_wh, trainers[0][0].cfg.batch_size
         rows = time_interleaved(trainers, steps)
     n = rows[0][2]
-    out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch {batch} at {w}x{h} (the default "
-           f"column), {torch.get_num_threads()} threads (median of steps 3-{steps}, the columns' steps interleaved, seconds)", "",
+    out = [f"### train-step: {args.scene}, cpu preset, {n:,} Gaussians in, batch {batch} at {w}x{h} (the first "
+           f"column), {torch.get_num_threads()} threads (median of steps 3-{steps}, the columns' steps interleaved, "
+           "seconds)", "",
            "| part | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for key, label in PARTS:
         out.append(f"| {label} | " + " | ".join(f"{r[1].get(key, 0):.3f}" for r in rows) + " |")

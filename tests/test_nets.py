@@ -465,7 +465,8 @@ def test_scene_self_attention_runs_once_for_views_that_share_the_scene_with_the_
 
     calls = []
     real = attention.AttentionLayer.forward
-    monkeypatch.setattr(attention.AttentionLayer, "forward", lambda self, x, s: calls.append(len(x)) or real(self, x, s))
+    monkeypatch.setattr(attention.AttentionLayer, "forward",
+                        lambda self, x, s: calls.append(len(x)) or real(self, x, s))
     a0, b0, g0 = run(pts.expand(3, -1, -1).contiguous())  # three copies in memory: each computed
     n0, calls[:] = list(calls), []
     a1, b1, g1 = run(pts.expand(3, -1, -1))  # one tensor three times: the scene's first self layer once
@@ -474,6 +475,7 @@ def test_scene_self_attention_runs_once_for_views_that_share_the_scene_with_the_
     torch.testing.assert_close(a1, a0)
     torch.testing.assert_close(b1, b0)
     torch.testing.assert_close(g1, g0)
+
 
 @pytest.mark.parametrize("name", ["cpu", "paper"])
 def test_block_shapes_for_presets(name):
