@@ -3,7 +3,7 @@
 Times each part of ``Trainer.train_step`` by wrapping the model's stages and the backward pass, as training runs and
 with each of its two exact shortcuts off: the scene encoder's reuse of the scene geometry (off: every step computes
 it again, the frozen first stage's output included) and the scene stream's first self-attention layer computed once
-for the step's views (off: once per view, as before ``stages.nets.attention._self_once``); or with the given
+for the step's views (off: once per view, as the aligner ran it before ``attention._self_once``); or with the given
 ``--variant`` settings. Every column starts where ``gsvisloc train`` would, and the columns' steps are interleaved;
 every column's Trainer is held at once (memory grows with them).
 """
