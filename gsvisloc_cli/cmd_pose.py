@@ -99,6 +99,8 @@ def refine_cmd(
                                               "needs --matcher-weights)."),
     matcher_weights: Optional[str] = typer.Option(None, "--matcher-weights", help="loftr: a local .safetensors "
                                                   "file of kornia's LoFTR weights (see stages/matchers/loftr.py)."),
+    sift_contrast: float = typer.Option(0.04, help="sift: OpenCV's contrastThreshold; "
+                                        "lower keeps fainter keypoints (plain walls)."),
     max_error: float = typer.Option(4.0, help="PnP inlier threshold in original-image pixels."),
     min_inliers: int = typer.Option(12, help="An iteration with fewer inliers keeps the previous pose."),
     max_depth_spread: float = typer.Option(0.02, help="Drop a render keypoint whose 5 x 5 rendered depths span "
@@ -115,7 +117,7 @@ def refine_cmd(
     from .console import err, kv_table, print_json, progress_bar
 
     cfg = refine.RefineConfig(iterations=iterations, matcher=matcher, matcher_weights=matcher_weights,
-                              max_error=max_error, min_inliers=min_inliers, max_depth_spread=max_depth_spread,
+                              sift_contrast=sift_contrast, max_error=max_error, min_inliers=min_inliers, max_depth_spread=max_depth_spread,
                               max_image_pixels=max_image_pixels)
     with progress_bar("refining poses", enabled=not quiet) as update:
         path = refine.run(cfg, poses, scene, images, output, queries, poses_txt, overwrite=overwrite, progress=update,

@@ -25,6 +25,7 @@ class RefineConfig:
     iterations: int = 3
     matcher: str = "sift"
     matcher_weights: str | None = None  # loftr: a local .safetensors file (recorded by sha256 in the inputs)
+    sift_contrast: float = 0.04   # sift: OpenCV's contrastThreshold; lower finds keypoints on plain walls
     max_error: float = 4.0        # PnP threshold in original-image pixels
     min_inliers: int = 12        # 20 before: it threw away correct poses of 15-19 SIFT matches on plain walls
     min_alpha: float = 0.5        # render pixels less opaque than this have no reliable depth
@@ -179,7 +180,7 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
         start = {n: (np.asarray(est[n].matrix()) if n in est else None, "" if n in est else "no input pose")
                  for n in qcams}
     g = load_gaussians(src)
-    matcher = get_matcher(config.matcher, config.matcher_weights)
+    matcher = get_matcher(config.matcher, config.matcher_weights, sift_contrast=config.sift_contrast)
     inputs = {"poses": file_input(poses), "scene_ply": file_input(src, scene_id)}
     if config.matcher_weights:
         inputs["matcher_weights"] = file_input(Path(config.matcher_weights))

@@ -14,15 +14,17 @@ Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 NAMES = ("sift", "loftr")
 
 
-def get_matcher(name: str, weights: str | None = None, device: str = "cpu") -> Matcher:
-    """``sift`` (OpenCV, no weights) or ``loftr`` (kornia, ``weights`` = a local .safetensors file). MASt3R is
-    not offered: its package is not on PyPI."""
+def get_matcher(name: str, weights: str | None = None, device: str = "cpu", sift_contrast: float = 0.04) -> Matcher:
+    """``sift`` (OpenCV, no weights; ``sift_contrast`` is its contrastThreshold) or ``loftr`` (kornia, ``weights``
+    = a local .safetensors file). MASt3R is not offered: its package is not on PyPI."""
     if name == "sift":
         from .sift import SiftMatcher
 
         if weights:
             raise InputError("the sift matcher takes no --matcher-weights")
-        return SiftMatcher()
+        if not sift_contrast > 0:
+            raise InputError(f"--sift-contrast {sift_contrast} must be above 0")
+        return SiftMatcher(contrast=sift_contrast)
     if name == "loftr":
         from .loftr import LoFTRMatcher
 

@@ -10,11 +10,12 @@ import numpy as np
 class SiftMatcher:
     max_keypoints: int = 4000
     ratio: float = 0.8
+    contrast: float = 0.04  # OpenCV's contrastThreshold (its default 0.04); lower keeps fainter keypoints
 
     def __post_init__(self):
         import cv2
 
-        self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints)
+        self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints, contrastThreshold=self.contrast)
 
     def detect(self, rgb_HW3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import cv2
