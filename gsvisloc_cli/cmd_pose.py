@@ -99,8 +99,8 @@ def refine_cmd(
                                               "needs --matcher-weights)."),
     matcher_weights: Optional[str] = typer.Option(None, "--matcher-weights", help="loftr: a local .safetensors "
                                                   "file of kornia's LoFTR weights (see stages/matchers/loftr.py)."),
-    sift_contrast: float = typer.Option(0.04, help="sift: OpenCV's contrastThreshold; "
-                                        "lower keeps fainter keypoints (plain walls)."),
+    sift_contrast: float = typer.Option(0.01, help="sift: OpenCV's contrastThreshold (its own default 0.04 "
+                                        "finds too few keypoints on plain walls to refine them; EXPERIMENTS.md)."),
     max_error: float = typer.Option(4.0, help="PnP inlier threshold in original-image pixels."),
     min_inliers: int = typer.Option(12, help="An iteration with fewer inliers keeps the previous pose."),
     max_depth_spread: float = typer.Option(0.02, help="Drop a render keypoint whose 5 x 5 rendered depths span "

@@ -25,7 +25,7 @@ class RefineConfig:
     iterations: int = 3
     matcher: str = "sift"
     matcher_weights: str | None = None  # loftr: a local .safetensors file (recorded by sha256 in the inputs)
-    sift_contrast: float = 0.04   # sift: OpenCV's contrastThreshold; lower finds keypoints on plain walls
+    sift_contrast: float = 0.01   # sift: OpenCV's contrastThreshold (its own 0.04 left plain walls unrefined)
     max_error: float = 4.0        # PnP threshold in original-image pixels
     min_inliers: int = 12        # 20 before: it threw away correct poses of 15-19 SIFT matches on plain walls
     min_alpha: float = 0.5        # render pixels less opaque than this have no reliable depth

@@ -220,7 +220,8 @@ def test_an_iteration_of_12_to_19_correct_matches_is_accepted_by_default(small_r
 
 def test_sift_contrast_keeps_the_faint_keypoints_of_a_plain_wall(small_room, tmp_path):
     """A faint texture (a plain wall: ±3 grey levels) gives OpenCV's SIFT no keypoint at its own contrast threshold
-    (0.04), and a hundred correct matches at 0.01; the setting reaches SIFT from get_matcher and from the CLI."""
+    (0.04), and a hundred correct matches at refine's default; the setting reaches SIFT from get_matcher and from
+    the CLI, whose default is the config's."""
     import cv2
 
     from stages.errors import InputError
@@ -232,18 +233,20 @@ def test_sift_contrast_keeps_the_faint_keypoints_of_a_plain_wall(small_room, tmp
     moved = np.roll(wall, (3, 5), (0, 1))  # the wall seen 5 px right and 3 px down
     k0, k1 = SiftMatcher(contrast=0.04)(wall, moved)
     assert len(k0) < 12  # under refine's gate: the pose would be kept as it came
-    k0, k1 = get_matcher("sift", sift_contrast=0.01)(wall, moved)
+    assert len(get_matcher("sift", sift_contrast=0.04)(wall, moved)[0]) == len(k0)
+    k0, k1 = get_matcher("sift", sift_contrast=refine.RefineConfig().sift_contrast)(wall, moved)
     assert len(k0) >= 50 and np.abs(k1 - k0 - [5, 3]).max() < 1
     with pytest.raises(InputError, match="sift-contrast"):
         get_matcher("sift", sift_contrast=0)
     gt = read_poses(small_room / "gt_test.txt")
     write_poses(tmp_path / "p.txt", dict(list(perturb(gt, 2.0, 1.0).items())[:1]))
-    r = runner.invoke(app, ["refine", str(tmp_path / "p.txt"), "--scene", str(small_room / "scene.ply"),
-                            "--images", str(small_room / "images"), "--queries",
-                            str(small_room / "queries_with_intrinsics.txt"), "-o", str(tmp_path / "r.h5"),
-                            "--iterations", "1", "--sift-contrast", "0.02", "-q"])
-    assert r.exit_code == 0, r.output
     import json
 
-    with h5py.File(tmp_path / "r.h5") as f:
-        assert json.loads(f.attrs["config"])["sift_contrast"] == 0.02
+    for flag, value in ((["--sift-contrast", "0.02"], 0.02), ([], refine.RefineConfig().sift_contrast)):
+        r = runner.invoke(app, ["refine", str(tmp_path / "p.txt"), "--scene", str(small_room / "scene.ply"),
+                                "--images", str(small_room / "images"), "--queries",
+                                str(small_room / "queries_with_intrinsics.txt"), "-o", str(tmp_path / "r.h5"),
+                                "--iterations", "1", "-q", "--overwrite", *flag])
+        assert r.exit_code == 0, r.output
+        with h5py.File(tmp_path / "r.h5") as f:
+            assert json.loads(f.attrs["config"])["sift_contrast"] == value

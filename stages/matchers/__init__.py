@@ -14,7 +14,7 @@ Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 NAMES = ("sift", "loftr")
 
 
-def get_matcher(name: str, weights: str | None = None, device: str = "cpu", sift_contrast: float = 0.04) -> Matcher:
+def get_matcher(name: str, weights: str | None = None, device: str = "cpu", sift_contrast: float = 0.01) -> Matcher:
     """``sift`` (OpenCV, no weights; ``sift_contrast`` is its contrastThreshold) or ``loftr`` (kornia, ``weights``
     = a local .safetensors file). MASt3R is not offered: its package is not on PyPI."""
     if name == "sift":

@@ -10,7 +10,9 @@ import numpy as np
 class SiftMatcher:
     max_keypoints: int = 4000
     ratio: float = 0.8
-    contrast: float = 0.04  # OpenCV's contrastThreshold (its default 0.04); lower keeps fainter keypoints
+    # OpenCV's contrastThreshold. Its own 0.04 finds 5-12 keypoints on a render of a plain wall, under refine's gate
+    # of 12 inliers; 0.01 finds 60-220 there (EXPERIMENTS.md, H-CT).
+    contrast: float = 0.01
 
     def __post_init__(self):
         import cv2
