@@ -117,8 +117,8 @@ def refine_cmd(
     from .console import err, kv_table, print_json, progress_bar
 
     cfg = refine.RefineConfig(iterations=iterations, matcher=matcher, matcher_weights=matcher_weights,
-                              sift_contrast=sift_contrast, max_error=max_error, min_inliers=min_inliers, max_depth_spread=max_depth_spread,
-                              max_image_pixels=max_image_pixels)
+                              sift_contrast=sift_contrast, max_error=max_error, min_inliers=min_inliers,
+                              max_depth_spread=max_depth_spread, max_image_pixels=max_image_pixels)
     with progress_bar("refining poses", enabled=not quiet) as update:
         path = refine.run(cfg, poses, scene, images, output, queries, poses_txt, overwrite=overwrite, progress=update,
                           viz_dir=viz)

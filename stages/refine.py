@@ -17,6 +17,7 @@ import numpy as np
 
 from .errors import InputError
 from .images import DEFAULT_MAX_PIXELS
+from .matchers.sift import CONTRAST as SIFT_CONTRAST
 from .pnp import PnPConfig, PoseResult, solve
 
 
@@ -25,7 +26,7 @@ class RefineConfig:
     iterations: int = 3
     matcher: str = "sift"
     matcher_weights: str | None = None  # loftr: a local .safetensors file (recorded by sha256 in the inputs)
-    sift_contrast: float = 0.01   # sift: OpenCV's contrastThreshold (its own 0.04 left plain walls unrefined)
+    sift_contrast: float = SIFT_CONTRAST  # sift: OpenCV's contrastThreshold (its own 0.04 left plain walls unrefined)
     max_error: float = 4.0        # PnP threshold in original-image pixels
     min_inliers: int = 12        # 20 before: it threw away correct poses of 15-19 SIFT matches on plain walls
     min_alpha: float = 0.5        # render pixels less opaque than this have no reliable depth
@@ -37,6 +38,8 @@ class RefineConfig:
     def __post_init__(self):
         if self.iterations < 1:
             raise InputError(f"--iterations {self.iterations} must be at least 1")
+        if not self.sift_contrast > 0:
+            raise InputError(f"--sift-contrast {self.sift_contrast} must be above 0")
         if not self.max_depth_spread >= 0:
             raise InputError(f"--max-depth-spread {self.max_depth_spread} must be 0 (off) or more")
 

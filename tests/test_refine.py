@@ -1,5 +1,7 @@
 """GS-CPR refinement on a synthetic room: perturbed poses get much closer to the truth."""
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -175,8 +177,6 @@ def test_loftr_matcher_from_local_weights(small_room, tmp_path):
                             str(small_room / "queries_with_intrinsics.txt"), "-o", str(tmp_path / "r.h5"),
                             "--iterations", "1", "--matcher", "loftr", "--matcher-weights", str(path), "-q"])
     assert r.exit_code == 0, r.output
-    import json
-
     from stages.artifacts import sha256_file
 
     with h5py.File(tmp_path / "r.h5") as f:
@@ -237,11 +237,9 @@ def test_sift_contrast_keeps_the_faint_keypoints_of_a_plain_wall(small_room, tmp
     k0, k1 = get_matcher("sift", sift_contrast=refine.RefineConfig().sift_contrast)(wall, moved)
     assert len(k0) >= 50 and np.abs(k1 - k0 - [5, 3]).max() < 1
     with pytest.raises(InputError, match="sift-contrast"):
-        get_matcher("sift", sift_contrast=0)
+        refine.RefineConfig(sift_contrast=0)
     gt = read_poses(small_room / "gt_test.txt")
     write_poses(tmp_path / "p.txt", dict(list(perturb(gt, 2.0, 1.0).items())[:1]))
-    import json
-
     for flag, value in ((["--sift-contrast", "0.02"], 0.02), ([], refine.RefineConfig().sift_contrast)):
         r = runner.invoke(app, ["refine", str(tmp_path / "p.txt"), "--scene", str(small_room / "scene.ply"),
                                 "--images", str(small_room / "images"), "--queries",

@@ -9,12 +9,13 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
+from .sift import CONTRAST
 
 Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 NAMES = ("sift", "loftr")
 
 
-def get_matcher(name: str, weights: str | None = None, device: str = "cpu", sift_contrast: float = 0.01) -> Matcher:
+def get_matcher(name: str, weights: str | None = None, device: str = "cpu", sift_contrast: float = CONTRAST) -> Matcher:
     """``sift`` (OpenCV, no weights; ``sift_contrast`` is its contrastThreshold) or ``loftr`` (kornia, ``weights``
     = a local .safetensors file). MASt3R is not offered: its package is not on PyPI."""
     if name == "sift":
@@ -22,8 +23,6 @@ def get_matcher(name: str, weights: str | None = None, device: str = "cpu", sift
 
         if weights:
             raise InputError("the sift matcher takes no --matcher-weights")
-        if not sift_contrast > 0:
-            raise InputError(f"--sift-contrast {sift_contrast} must be above 0")
         return SiftMatcher(contrast=sift_contrast)
     if name == "loftr":
         from .loftr import LoFTRMatcher

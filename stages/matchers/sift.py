@@ -6,13 +6,16 @@ from dataclasses import dataclass
 import numpy as np
 
 
+# OpenCV's contrastThreshold for refine. Its own 0.04 finds 5-12 keypoints on a render of a plain wall, under refine's
+# gate of 12 inliers; 0.01 finds 60-220 there (EXPERIMENTS.md, H-CT).
+CONTRAST = 0.01
+
+
 @dataclass
 class SiftMatcher:
     max_keypoints: int = 4000
     ratio: float = 0.8
-    # OpenCV's contrastThreshold. Its own 0.04 finds 5-12 keypoints on a render of a plain wall, under refine's gate
-    # of 12 inliers; 0.01 finds 60-220 there (EXPERIMENTS.md, H-CT).
-    contrast: float = 0.01
+    contrast: float = CONTRAST
 
     def __post_init__(self):
         import cv2
