@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from .sift import CONTRAST
+from .sift import CONTRAST, SiftMatcher
 
 Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 NAMES = ("sift", "loftr")
@@ -19,8 +19,6 @@ def get_matcher(name: str, weights: str | None = None, device: str = "cpu", sift
     """``sift`` (OpenCV, no weights; ``sift_contrast`` is its contrastThreshold) or ``loftr`` (kornia, ``weights``
     = a local .safetensors file). MASt3R is not offered: its package is not on PyPI."""
     if name == "sift":
-        from .sift import SiftMatcher
-
         if weights:
             raise InputError("the sift matcher takes no --matcher-weights")
         return SiftMatcher(contrast=sift_contrast)
