@@ -24,6 +24,9 @@ def localize_cmd(
                                                                      "NAME.json; default: the shipped model)."),
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (every stage's artifact, poses.txt)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations (0: PnP poses only)."),
+    visibility_passes: int = typer.Option(2, help="PnP solved again this many times on the matches whose scene "
+                                          "point the 3DGS shows at the latest pose (see pnp --scene; 0: PnP on "
+                                          "every match)."),
     threshold: Optional[float] = ThresholdOpt,
     fine_readout: Optional[str] = typer.Option(None, "--fine-readout", help="A fine match's position: mean (the "
                                                "heatmap's expectation) or peak (near its maximum); default: the "
@@ -57,7 +60,8 @@ def localize_cmd(
     w, h = parse_image_size(image_size)
     cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, image_width=w,
                                   image_height=h, device=device, max_image_pixels=max_image_pixels,
-                                  fine_readout=fine_readout, scene_samples=scene_samples)
+                                  fine_readout=fine_readout, scene_samples=scene_samples,
+                                  visibility_passes=visibility_passes)
     oracle_gt = None
     if oracle_matches:
         from stages import evaluate

@@ -24,6 +24,14 @@ def pnp_cmd(
                                    "sets; EXPERIMENTS.md)."),
     max_trials: int = typer.Option(10_000, help="RANSAC iterations at most."),
     seed: int = typer.Option(0, help="RANSAC seed (results are deterministic)."),
+    scene: Optional[Path] = typer.Option(None, "--scene", help="The 3DGS (.ply or scene folder) the matches were "
+                                         "made against: each pose is then solved again on the matches whose scene "
+                                         "point the 3DGS shows at that pose (a depth render; no pixels are "
+                                         "matched). Without it: PnP on every match."),
+    visibility_passes: int = typer.Option(2, help="With --scene: how many times to render the depth at the latest "
+                                          "pose and re-solve (0: off)."),
+    visibility_tol: float = typer.Option(0.1, help="With --scene: a point is seen when its depth is within this "
+                                         "share of the rendered depth."),
     overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
     """Solve each query's pose with LO-RANSAC PnP + refinement (pycolmap), with the query camera's model."""
@@ -32,9 +40,10 @@ def pnp_cmd(
     from .console import err, kv_table, print_json, progress_bar
 
     cfg = pnp.PnPConfig(max_error=max_error, min_inliers=min_inliers, min_num_trials=min_trials,
-                         max_num_trials=max_trials, seed=seed)
+                         max_num_trials=max_trials, seed=seed, visibility_passes=visibility_passes,
+                         visibility_tol=visibility_tol)
     with progress_bar("solving poses", enabled=not quiet) as update:
-        path = pnp.run(cfg, matches, output, poses_txt, overwrite=overwrite, progress=update)
+        path = pnp.run(cfg, matches, output, poses_txt, overwrite=overwrite, progress=update, scene=scene)
     s = pnp.summary(path)
     if not quiet:
         err.print(kv_table(f"poses {path}", {"queries": s["num_queries"], "localized": s["num_localized"],

@@ -8,7 +8,7 @@ For each test view (evenly spaced, at most --views), with the ground-truth pose 
 - fine level on ground-truth cells: median error of the fine expectation against the projected point, beside
   the error of the plain cell centre, and the median heatmap variance (per axis; a uniform 8 px cell is 5.3);
 - coarse level: of the mutual nearest neighbours at theta = 0 and at the model's theta_c, the share in the exact
-  cell and within one cell, their median confidence for correct (exact cell) and wrong (> 1 cell off) matches;
+  cell, within one cell and of points not visible in the view (out of it, occluded or off the depth by > 5 cm), their median confidence for correct (exact cell) and wrong (> 1 cell off) matches;
   and where the fine level then puts them: the share within 2 and 4 network px of the truth, the median error
   of those in the exact cell and of those one cell off (can the fine window reach a neighbour's point?);
 - PnP on the network's matches at the model's theta_c with a few thresholds (network pixels x resize factor):
@@ -141,6 +141,7 @@ def run() -> None:
                 med_at = lambda m: float(np.median(err[m])) if m.any() else None  # noqa: E731
                 r[name] = {"matches": int(len(i)), "exact": float(np.mean(dist == 0)) if len(i) else 0.0,
                            "within1": float(np.mean(dist <= 1)) if len(i) else 0.0,
+                           "not_visible": float(np.mean(dist == 99)) if len(i) else 0.0,
                            "within2px": float(np.mean(err <= 2)) if len(i) else 0.0,
                            "within4px": float(np.mean(err <= 4)) if len(i) else 0.0,
                            "err_exact_px": med_at(dist == 0), "err_off1_px": med_at(dist == 1),
@@ -187,7 +188,7 @@ def run() -> None:
                "fine_var_px2": med("fine_var_px2"), "num_gt": med("num_gt"), "gt_cells": med("gt_cells")}
     for name in ("th0", "model"):
         summary[name] = {k: float(np.mean([r[name][k] for r in rows]))
-                         for k in ("matches", "exact", "within1", "within2px", "within4px")}
+                         for k in ("matches", "exact", "within1", "not_visible", "within2px", "within4px")}
         for k in ("conf_exact", "conf_wrong", "err_exact_px", "err_off1_px"):
             vals = [r[name][k] for r in rows if r[name][k] is not None]
             summary[name][k] = float(np.median(vals)) if vals else None

@@ -98,7 +98,7 @@ def run(work: str | Path | None = None, model: str | Path | None = None, oracle:
             " not by the network; this checks pnp, refine and evaluate only.")
         scene_h5 = prep_gs.run(prep_gs.PrepConfig(), scene_dir / "scene.ply", out / "scene.h5")
         m = oracle_matches(scene_h5, queries, gt, out / "matches.h5")
-        poses = pnp.run(pnp.PnPConfig(), m, out / "poses.h5", out / "poses_pnp.txt")
+        poses = pnp.run(pnp.PnPConfig(), m, out / "poses.h5", out / "poses_pnp.txt", scene=scene_dir / "scene.ply")
         final = poses
         if refine_iterations:
             final = refine.run(refine.RefineConfig(iterations=refine_iterations), poses, scene_dir / "scene.ply",

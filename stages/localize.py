@@ -21,6 +21,7 @@ from .images import DEFAULT_MAX_PIXELS
 class LocalizeConfig:
     refine_iterations: int = 3   # 0: no refinement
     pnp_max_error: float | None = None  # None: pnp's auto threshold
+    visibility_passes: int = 2  # pnp's re-solves on the matches the scene shows at the pose (0: off)
     refine_max_error: float = 4.0
     threshold: float | None = None
     image_width: int | None = None   # network input (None: the model's)
@@ -49,8 +50,9 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
         raise InputError("localize needs --model CKPT (or --oracle-matches with --gt)")
     else:
         p = _network_matches(cfg, src, queries, images, model, out, sfx, shard, overwrite, step("matching"))
-    p["poses"] = pnp.run(pnp.PnPConfig(max_error=cfg.pnp_max_error), p["matches"], out / f"poses{sfx}.h5",
-                         out / f"poses_pnp{sfx}.txt", overwrite=overwrite, progress=step("pnp"))
+    p["poses"] = pnp.run(pnp.PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes),
+                         p["matches"], out / f"poses{sfx}.h5", out / f"poses_pnp{sfx}.txt", overwrite=overwrite,
+                         progress=step("pnp"), scene=src)
     final = out / f"poses{sfx}.txt"
     if cfg.refine_iterations > 0:
         p["refined"] = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations, max_error=cfg.refine_max_error,

@@ -17,6 +17,15 @@ consensus sets (neighbour-cell matches displaced along the same direction), so w
 is a coin toss: over 570 held-out object views (30 learning-curve snapshots) 1,000 samples at least localized
 335-338 within 5 cm/5 deg against 314-323 with pycolmap's 100, over three seeds each, for 48 against 30 ms a
 query (EXPERIMENTS.md, "RANSAC stops too early").
+
+With the scene (``run(..., scene=)``: the 3DGS the matches were made against) each pose is solved again on the
+matches whose scene point the 3DGS shows at that pose: its z-depth is rendered there and a point counts as seen when
+it lies inside the image, in front, and within ``visibility_tol`` (relative) of the rendered depth, the test the
+training's ground truth makes (:func:`stages.data.gt.depth_agrees`). A network matches points that the view
+does not see (behind a wall, outside the frame) to some cell; near their projection such matches are consistent
+enough to stay RANSAC inliers and pull the pose off. The depth render is the only use of the scene: no pixels are
+matched again (that is ``refine``). ``visibility_passes`` times, each from the latest pose; a re-solve that fails
+keeps the pose before it (EXPERIMENTS.md, "H-VR").
 """
 from __future__ import annotations
 
@@ -31,6 +40,7 @@ from .errors import InputError
 
 DEFAULT_MAX_ERROR = 8.0  # original pixels, for matches that carry no network size
 AUTO_NET_PX = {True: 6.0, False: 8.0}  # network pixels, by whether the model has a fine level
+VISIBILITY_TOL = 0.1  # relative depth tolerance of the visibility re-solve (0.05 and 0.1 measured, EXPERIMENTS.md)
 
 
 def auto_max_error(model_cfg, scale_xy: tuple[float, float]) -> float:
@@ -51,6 +61,8 @@ class PnPConfig:
     min_inliers: int = 6
     refine: bool = True
     seed: int = 0
+    visibility_passes: int = 2  # re-solves on the matches the scene shows at the pose (needs the scene; 0: off)
+    visibility_tol: float = VISIBILITY_TOL
 
     def __post_init__(self):
         if self.max_error is not None and self.max_error <= 0:
@@ -60,6 +72,10 @@ class PnPConfig:
                              f"{self.max_num_trials}")
         if self.min_matches < 4:
             raise InputError("PnP needs at least 4 matches (min_matches >= 4)")
+        if self.visibility_passes < 0:
+            raise InputError(f"--visibility-passes {self.visibility_passes} must be 0 or more")
+        if not self.visibility_tol > 0:
+            raise InputError(f"--visibility-tol {self.visibility_tol} must be positive")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -73,6 +89,7 @@ class PoseResult:
     num_inliers: int = 0
     cam_from_world: np.ndarray | None = None  # (3, 4) float64
     inlier_mask: np.ndarray | None = None     # (M,) bool
+    visible_mask: np.ndarray | None = None    # (M,) bool: the matches the last visibility re-solve kept
 
 
 def solve(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConfig) -> PoseResult:
@@ -106,6 +123,47 @@ def solve(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConf
     return PoseResult(True, "", m, n_in, M, mask)
 
 
+def visible_matches(points3D_M3: np.ndarray, camera, cam_from_world_34: np.ndarray, depth_HW: np.ndarray,
+                    rel_tol: float) -> np.ndarray:
+    """(M,) bool: the points a z-depth render ``depth_HW`` of ``camera`` at ``cam_from_world`` shows (in front,
+    inside the image through the full camera model, on the rendered surface within ``rel_tol``)."""
+    from .data.gt import depth_agrees
+    from .geometry.cameras import project
+
+    M = np.asarray(cam_from_world_34, np.float64)[:3]
+    X = np.asarray(points3D_M3, np.float64)
+    Xc = X @ M[:, :3].T + M[:, 3]
+    uv, _ = project(camera, M, X)
+    inside = (Xc[:, 2] > 1e-2) & np.isfinite(uv).all(1)
+    inside[inside] &= ((uv[inside, 0] >= 0) & (uv[inside, 0] < camera.width) & (uv[inside, 1] >= 0)
+                       & (uv[inside, 1] < camera.height))
+    vis = np.zeros(len(X), bool)
+    vis[np.flatnonzero(inside)] = depth_agrees(Xc[inside], camera, depth_HW, rel_tol)
+    return vis
+
+
+def solve_visible(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConfig, gaussians) -> PoseResult:
+    """:func:`solve`, then ``cfg.visibility_passes`` re-solves on the matches whose point ``gaussians`` (the full
+    3DGS) show at the latest pose; masks stay over all M matches. A re-solve that fails ends the passes and keeps
+    the pose before it."""
+    from .raster import render
+
+    r = solve(points2D_M2, points3D_M3, camera, cfg)
+    kp, X = np.asarray(points2D_M2, np.float64), np.asarray(points3D_M3, np.float64)
+    for _ in range(cfg.visibility_passes):
+        if not r.success:
+            break
+        depth = render(gaussians, camera, r.cam_from_world).depth_HW
+        keep = visible_matches(X, camera, r.cam_from_world, depth, cfg.visibility_tol)
+        r2 = solve(kp[keep], X[keep], camera, cfg)
+        if not r2.success:
+            break
+        mask = np.zeros(len(kp), bool)
+        mask[np.flatnonzero(keep)] = r2.inlier_mask
+        r = PoseResult(True, "", len(kp), r2.num_inliers, r2.cam_from_world, mask, keep)
+    return r
+
+
 def result_datasets(r: PoseResult) -> tuple[dict, dict]:
     """(datasets, attrs) of one query group in poses.h5."""
     ds = {"success": np.bool_(r.success), "num_matches": np.int64(r.num_matches),
@@ -113,23 +171,42 @@ def result_datasets(r: PoseResult) -> tuple[dict, dict]:
           "inlier_mask": r.inlier_mask if r.inlier_mask is not None else np.zeros(r.num_matches, bool)}
     if r.success:
         ds["cam_from_world"] = r.cam_from_world
+    if r.visible_mask is not None:
+        ds["visible_mask"] = r.visible_mask
     return ds, {"reason": r.reason}
 
 
 def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: str | Path | None = None,
-        overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> Path:
-    """Solve every query of ``matches``; write poses.h5 and the hloc text file (default: beside, .txt)."""
+        overwrite: bool = False, progress: Callable[[int, int], None] | None = None,
+        scene: str | Path | None = None) -> Path:
+    """Solve every query of ``matches``; write poses.h5 and the hloc text file (default: beside, .txt). With
+    ``scene`` (the 3DGS .ply or scene folder the matches were made against) and ``visibility_passes`` > 0, each
+    pose is solved again on the matches the scene shows at it (module docstring); without, the config written
+    says ``visibility_passes = 0``."""
     from dataclasses import replace
 
-    from .artifacts import BatchWriter, file_input, open_h5, query_datasets, query_names, read_meta
+    from .artifacts import (BatchWriter, file_input, id_algorithm, open_h5, query_datasets, query_names, read_meta,
+                            scene_digest)
     from .geometry import parse_camera
 
     output = Path(output)
+    if scene is None:
+        config = replace(config, visibility_passes=0)
     with open_h5(matches, "matches") as f:
         scene_id, model_id = str(f.attrs["scene_id"]), f.attrs.get("model_id")
         model_cfg = read_meta(f).get("config", {}).get("model", {})
         names = query_names(f)
         inputs = {"matches": file_input(matches)}
+        gaussians = None
+        if config.visibility_passes > 0:
+            from .gaussians import load_gaussians, resolve_scene_path
+
+            src = resolve_scene_path(scene)
+            if scene_digest(src, id_algorithm(scene_id)) != scene_id:
+                raise InputError(f"--scene {src} is not the scene these matches were made against "
+                                 f"(their scene_id is {scene_id[:16]}...)", matches)
+            inputs["scene_ply"] = file_input(src, scene_id)
+            gaussians = load_gaussians(src)
         with BatchWriter(output, "poses", config=config.to_json(), inputs=inputs, scene_id=scene_id,
                          model_id=None if model_id is None else str(model_id), overwrite=overwrite) as writer:
             todo = [n for n in names if n not in writer.done]
@@ -149,7 +226,7 @@ def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: s
                     if "network_size" in g.attrs and "image_size" in g.attrs:
                         (w, h), (wn, hn) = g.attrs["image_size"], g.attrs["network_size"]
                         qcfg = replace(config, max_error=auto_max_error(model_cfg, (w / wn, h / hn)))
-                r = solve(kp, X, cam, qcfg)
+                r = solve(kp, X, cam, qcfg) if gaussians is None else solve_visible(kp, X, cam, qcfg, gaussians)
                 ds, attrs = result_datasets(r)
                 writer.add(name, ds, {**attrs, "camera": str(g.attrs["camera"]), "max_error": qcfg.max_error})
                 if progress:

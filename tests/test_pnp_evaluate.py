@@ -248,3 +248,82 @@ def test_pnp_anatomy_script_measures_matches_against_truth(tmp_path, rng):
     assert cut["drop_lowest_90pct"]["recall_5cm_5deg"] == 0.75
     with pytest.raises(SystemExit, match="between 0 and 1"):
         mod.analyse(tmp_path, gt_txt, score_cuts=(1.5,))
+
+
+def _seen_and_hidden(small_room, rng, n_seen=300, n_hidden=150, shift_px=3.0):
+    """A test view of the synthetic room: scene points on the surface its depth render shows (keypoints at their
+    projection + 1 px noise), and points 1.5x deeper on the same rays, hidden behind that surface, whose
+    keypoints are all displaced by ``shift_px`` along x: consistent enough with the true pose to stay RANSAC
+    inliers and pull the pose off."""
+    from stages.gaussians import load_gaussians
+    from stages.geometry import read_queries
+    from stages.raster import camera_intrinsics, render
+
+    name, pose = next(iter(read_poses(small_room / "gt_test.txt").items()))
+    cam = read_queries(small_room / "queries_with_intrinsics.txt")[name]
+    g = load_gaussians(small_room / "scene.ply")
+    M = pose.matrix()
+    depth = render(g, cam, M).depth_HW
+    K, _, _, _ = camera_intrinsics(cam)
+    vv, uu = np.nonzero(depth > 0)
+    pick = rng.choice(len(uu), n_seen + n_hidden, replace=False)
+    u, v = uu[pick] + 0.5, vv[pick] + 0.5  # pixel centres
+    Xc = np.c_[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))] * depth[vv[pick], uu[pick], None]
+    Xc[n_seen:] *= 1.5
+    X = (Xc - M[:, 3]) @ M[:, :3]
+    kp = np.c_[u, v] + rng.normal(0, 1.0, (len(u), 2))
+    kp[n_seen:, 0] += shift_px
+    return name, cam, M, g, kp, X
+
+
+def test_visibility_resolve_drops_the_matches_of_hidden_points(small_room, tmp_path, rng):
+    """With the scene, PnP solves again on the matches whose point the 3DGS shows at the pose: the hidden points'
+    matches are dropped and the pose is nearer the truth than PnP on every match."""
+    name, cam, M, g, kp, X = _seen_and_hidden(small_room, rng)
+    seen = np.arange(len(X)) < 300
+    cfg = pnp.PnPConfig(max_error=8.0)
+    plain = pnp.solve(kp, X, cam, cfg)
+    vis = pnp.solve_visible(kp, X, cam, cfg, g)
+    assert plain.success and vis.success and plain.visible_mask is None
+    assert vis.visible_mask.shape == vis.inlier_mask.shape == (len(X),)
+    assert vis.visible_mask[seen].mean() > 0.95 and vis.visible_mask[~seen].mean() < 0.05
+    assert not (vis.inlier_mask & ~vis.visible_mask).any()
+    assert plain.inlier_mask[~seen].mean() > 0.9  # the hidden points' matches are inliers of the plain solve
+    e_plain, e_vis = (evaluate.pose_errors(r.cam_from_world, M)[0] for r in (plain, vis))
+    assert e_vis < 0.5 * e_plain, (e_vis, e_plain)
+    # no passes: the plain solve
+    off = pnp.solve_visible(kp, X, cam, pnp.PnPConfig(max_error=8.0, visibility_passes=0), g)
+    assert np.allclose(off.cam_from_world, plain.cam_from_world) and off.visible_mask is None
+
+
+def test_pnp_run_with_the_scene_records_the_check_and_refuses_another_scene(small_room, tmp_path, rng):
+    from typer.testing import CliRunner
+
+    from gsvisloc_cli.app import app
+    from stages.artifacts import open_h5, read_meta, scene_digest
+
+    name, cam, M, g, kp, X = _seen_and_hidden(small_room, rng)
+    ply = small_room / "scene.ply"
+    m = tmp_path / "m.h5"
+    with BatchWriter(m, "matches", config={}, inputs={}, scene_id=scene_digest(ply), model_id="m") as w:
+        w.add(name, {"keypoints": kp.astype(np.float32), "points3D": X.astype(np.float32),
+                     "scores": np.ones(len(kp), np.float32)}, {"camera": camera_to_text(cam)})
+    runner = CliRunner()
+    r = runner.invoke(app, ["pnp", str(m), "-o", str(tmp_path / "v.h5"), "--scene", str(ply), "-q"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["pnp", str(m), "-o", str(tmp_path / "p.h5"), "-q"])
+    assert r.exit_code == 0, r.output
+    with open_h5(tmp_path / "v.h5", "poses") as f:
+        assert read_meta(f)["config"]["visibility_passes"] == 2 and "scene_ply" in read_meta(f)["inputs"]
+        visible = f[name]["visible_mask"][...]
+    with open_h5(tmp_path / "p.h5", "poses") as f:
+        assert read_meta(f)["config"]["visibility_passes"] == 0 and "visible_mask" not in f[name]
+    assert visible[:300].mean() > 0.95 and visible[300:].mean() < 0.05
+    e = {k: evaluate.pose_errors(pnp.read_results(tmp_path / f"{k}.h5")[name]["cam_from_world"], M)[0]
+         for k in ("v", "p")}
+    assert e["v"] < e["p"], e
+    # matches of another scene: refused, not solved against the wrong geometry
+    other = write_matches(tmp_path / "other.h5", {name: (kp, X, cam)})
+    r = runner.invoke(app, ["pnp", str(other), "-o", str(tmp_path / "o.h5"), "--scene", str(ply), "-q"])
+    assert r.exit_code != 0 and "not the scene these matches were made against" in r.output
+    assert not (tmp_path / "o.h5").exists()

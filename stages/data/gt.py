@@ -25,6 +25,17 @@ class GTMatches:
     num_in_view: int    # points in front and inside the image, before the occlusion test
 
 
+def depth_agrees(Xc_N3: np.ndarray, camera, depth_HW: np.ndarray, rel_tol: float, abs_tol: float = 0.0) -> np.ndarray:
+    """(N,) bool: whether each point (camera coordinates, in front and inside the image) lies on the surface a
+    pinhole z-depth render of the camera shows at its pinhole projection, within max(rel_tol * depth, abs_tol);
+    False where the render shows nothing (depth 0)."""
+    K = np.asarray(camera.calibration_matrix(), np.float64)
+    pin = (Xc_N3 @ K.T)[:, :2] / Xc_N3[:, 2:3]  # where the (pinhole) depth render shows the point
+    ij = np.clip(np.floor(pin).astype(np.int64), 0, [depth_HW.shape[1] - 1, depth_HW.shape[0] - 1])
+    d = depth_HW[ij[:, 1], ij[:, 0]].astype(np.float64)
+    return (d > 0) & (np.abs(Xc_N3[:, 2] - d) <= np.maximum(rel_tol * d, abs_tol))
+
+
 def resize_affine(orig_wh: tuple[int, int], net_wh: tuple[int, int]) -> np.ndarray:
     """The 2 x 3 map original pixels -> network pixels of a plain resize (edges at integers in both)."""
     (W, H), (Wn, Hn) = orig_wh, net_wh
@@ -48,12 +59,8 @@ def gt_matches(points_S3: np.ndarray, cam_from_world_34: np.ndarray, camera, net
     xy_all = uv @ A[:, :2].T + A[:, 2]
     inside = front & np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
     inside &= (xy_all[:, 0] >= 0) & (xy_all[:, 0] < Wn) & (xy_all[:, 1] >= 0) & (xy_all[:, 1] < Hn)
-    K = np.asarray(camera.calibration_matrix(), np.float64)
-    pin = (Xc[inside] @ K.T)[:, :2] / z[inside, None]  # where the (pinhole) depth render shows the point
-    ij = np.clip(np.floor(pin).astype(np.int64), 0, [depth_HW.shape[1] - 1, depth_HW.shape[0] - 1])
-    d = depth_HW[ij[:, 1], ij[:, 0]].astype(np.float64)
     visible = np.zeros(len(z), bool)
-    visible[np.flatnonzero(inside)] = (d > 0) & (np.abs(z[inside] - d) <= np.maximum(rel_tol * d, abs_tol))
+    visible[np.flatnonzero(inside)] = depth_agrees(Xc[inside], camera, depth_HW, rel_tol, abs_tol)
     j = np.flatnonzero(visible)
     xy = xy_all[j]
     wc = Wn // stride
