@@ -278,6 +278,14 @@ def _bench_pnp(args) -> str:
     return bench_pnp(args)
 
 
+@case("pnp-visibility")
+def _bench_pnp_visibility(args) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_pose import bench_pnp_visibility
+
+    return bench_pnp_visibility(args)
+
+
 @case("refine")
 def _bench_refine(args) -> str:
     sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -1,8 +1,11 @@
-"""Benchmark cases ``pnp`` and ``refine`` (registered by scripts/bench.py).
+"""Benchmark cases ``pnp``, ``pnp-visibility`` and ``refine`` (registered by scripts/bench.py).
 
 pnp: 2,000 matches (30% outliers, 1 px noise) of a room-sized scene, our LO-RANSAC + refinement (pycolmap)
 against ``cv2.solvePnPRansac`` (+ ``cv2.solvePnPRefineLM`` on its inliers) on the same matches.
-refine: one GS-CPR iteration (render 640x480, SIFT both images, lift, PnP) on a 300K-Gaussian synth room.
+pnp-visibility: ``pnp --scene``'s re-solve (depth renders at 640x480 + PnP again) against PnP on every match, on a
+300K-Gaussian synth room: 300 matches of points on the surface a test view shows, 150 of points hidden behind it
+whose keypoints are 3 px off (as a network matches points the view does not see).
+refine: one GS-CPR iteration (render 640x480, SIFT both images, lift, PnP) on the same room.
 """
 from __future__ import annotations
 
@@ -63,8 +66,62 @@ def bench_pnp(args) -> str:
                       "|---|---|---|---|---|", *rows])
 
 
-def bench_refine(args) -> str:
+def _room(d: str) -> Path:
     from stages import synth
+
+    out = Path(d) / "room"
+    synth.run(synth.preset("default", num_gaussians=300_000, num_train=1, num_test=4), out)
+    return out
+
+
+def bench_pnp_visibility(args) -> str:
+    from stages.evaluate import pose_errors
+    from stages.gaussians import load_gaussians
+    from stages.geometry import read_poses, read_queries
+    from stages.pnp import PnPConfig, solve, solve_visible
+    from stages.raster import camera_intrinsics, render
+
+    cfg = PnPConfig(max_error=8.0)
+    t_plain, t_vis, e_plain, e_vis = [], [], [], []
+    with tempfile.TemporaryDirectory() as d:
+        out = _room(d)
+        g = load_gaussians(out / "scene.ply")
+        cams = read_queries(out / "queries_with_intrinsics.txt")
+        for name, pose in read_poses(out / "gt_test.txt").items():
+            cam, M = cams[name], np.asarray(pose.matrix())
+            depth = render(g, cam, M).depth_HW
+            K, _, _, _ = camera_intrinsics(cam)
+            for seed in range(args.repeat):
+                rng = np.random.default_rng(seed)
+                vv, uu = np.nonzero(depth > 0)
+                pick = rng.choice(len(uu), 450, replace=False)
+                u, v = uu[pick] + 0.5, vv[pick] + 0.5
+                Xc = np.c_[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(450)] * depth[vv[pick], uu[pick], None]
+                Xc[300:] *= 1.5  # hidden behind the surface, on the same rays
+                X = (Xc - M[:, 3]) @ M[:, :3]
+                kp = np.c_[u, v] + rng.normal(0, 1.0, (450, 2))
+                kp[300:, 0] += 3.0
+                solve_visible(kp, X, cam, cfg, g)  # warm-up (numba)
+                for fn, ts, es in ((lambda: solve(kp, X, cam, cfg), t_plain, e_plain),
+                                   (lambda: solve_visible(kp, X, cam, cfg, g), t_vis, e_vis)):
+                    t = time.perf_counter()
+                    r = fn()
+                    ts.append(time.perf_counter() - t)
+                    es.append(pose_errors(r.cam_from_world, M) if r.success else (np.inf, np.inf))
+        n = len(g)
+    rows = []
+    for label, ts, es in (("PnP on every match", t_plain, e_plain),
+                          (f"visibility re-solve, {cfg.visibility_passes} passes (depth render + PnP each)", t_vis, e_vis)):
+        e = np.array(es)
+        rows.append(f"| {label} | {1000 * np.median(ts):.0f} ms | {100 * np.median(e[:, 0]):.2f} cm | "
+                    f"{np.median(e[:, 1]):.3f}° |")
+    return "\n".join([f"### pnp-visibility: 450 matches (150 of hidden points), 640x480, {n:,} Gaussians "
+                      f"({len(t_vis)} problems)", "",
+                      "| solver | median time | median position error | median rotation error |", "|---|---|---|---|",
+                      *rows])
+
+
+def bench_refine(args) -> str:
     from stages.gaussians import load_gaussians
     from stages.geometry import read_poses, read_queries
     from stages.images import read_rgb
@@ -72,8 +129,7 @@ def bench_refine(args) -> str:
     from stages.refine import RefineConfig, refine_query
 
     with tempfile.TemporaryDirectory() as d:
-        out = Path(d) / "room"
-        synth.run(synth.preset("default", num_gaussians=300_000, num_train=1, num_test=4), out)
+        out = _room(d)
         g = load_gaussians(out / "scene.ply")
         gt = read_poses(out / "gt_test.txt")
         cams = read_queries(out / "queries_with_intrinsics.txt")

@@ -313,8 +313,11 @@ def test_pnp_run_with_the_scene_records_the_check_and_refuses_another_scene(smal
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["pnp", str(m), "-o", str(tmp_path / "p.h5"), "-q"])
     assert r.exit_code == 0, r.output
+    default = pnp.PnPConfig()
     with open_h5(tmp_path / "v.h5", "poses") as f:
-        assert read_meta(f)["config"]["visibility_passes"] == 2 and "scene_ply" in read_meta(f)["inputs"]
+        c = read_meta(f)["config"]
+        assert (c["visibility_passes"], c["visibility_tol"]) == (default.visibility_passes, default.visibility_tol) > (0, 0)
+        assert "scene_ply" in read_meta(f)["inputs"]
         visible = f[name]["visible_mask"][...]
     with open_h5(tmp_path / "p.h5", "poses") as f:
         assert read_meta(f)["config"]["visibility_passes"] == 0 and "visible_mask" not in f[name]
@@ -322,6 +325,20 @@ def test_pnp_run_with_the_scene_records_the_check_and_refuses_another_scene(smal
     e = {k: evaluate.pose_errors(pnp.read_results(tmp_path / f"{k}.h5")[name]["cam_from_world"], M)[0]
          for k in ("v", "p")}
     assert e["v"] < e["p"], e
+    r = runner.invoke(app, ["pnp", str(m), "-o", str(tmp_path / "one.h5"), "--scene", str(ply), "-q",
+                            "--visibility-passes", "1", "--visibility-tol", "0.05"])
+    assert r.exit_code == 0, r.output
+    with open_h5(tmp_path / "one.h5", "poses") as f:
+        c = read_meta(f)["config"]
+        assert (c["visibility_passes"], c["visibility_tol"]) == (1, 0.05)
+    # localize's default is pnp's (each CLI default is a literal: the CLI imports no stage at start-up)
+    import inspect
+
+    from gsvisloc_cli.cmd_localize import localize_cmd
+    from stages.localize import LocalizeConfig
+
+    cli = inspect.signature(localize_cmd).parameters["visibility_passes"].default.default
+    assert cli == LocalizeConfig().visibility_passes == default.visibility_passes
     # matches of another scene: refused, not solved against the wrong geometry
     other = write_matches(tmp_path / "other.h5", {name: (kp, X, cam)})
     r = runner.invoke(app, ["pnp", str(other), "-o", str(tmp_path / "o.h5"), "--scene", str(ply), "-q"])
