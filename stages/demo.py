@@ -74,6 +74,19 @@ def _scene_ok(scene_dir: Path) -> bool:
         return False
 
 
+def _settings_digest() -> str:
+    """8 hex digits of the default settings of every stage the demo runs."""
+    import hashlib
+    from dataclasses import asdict
+
+    from . import encode_scene, localize, match, pnp, prep_gs, refine
+
+    cfgs = [prep_gs.PrepConfig(), encode_scene.EncodeConfig(), match.MatchConfig(), pnp.PnPConfig(),
+            refine.RefineConfig(), localize.LocalizeConfig()]
+    text = json.dumps([asdict(c) for c in cfgs], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
 def run(work: str | Path | None = None, model: str | Path | None = None, oracle: bool = False,
         refine_iterations: int = 3, log=print) -> dict:
     from . import evaluate, localize, pnp, prep_gs, refine
@@ -87,12 +100,15 @@ def run(work: str | Path | None = None, model: str | Path | None = None, oracle:
         make_scene(scene_dir)
     queries = read_queries(scene_dir / "queries_with_intrinsics.txt")
     gt = {n: r.matrix() for n, r in read_poses(scene_dir / "gt_test.txt").items()}
+    # one folder per model and per version of the stages' default settings: the cached artifacts name the model
+    # and the settings they were made with, and a resumed stage refuses artifacts of other settings, so a demo
+    # rerun after an upgrade that changed a default starts a new folder instead of failing
     if oracle:
-        out = work / "oracle"
-    else:  # one folder per model: localize's cached artifacts name the model they were made with
+        out = work / f"oracle_{_settings_digest()}"
+    else:
         from .artifacts import sha256_file
 
-        out = work / f"run_{sha256_file(model)[:12]}"
+        out = work / f"run_{sha256_file(model)[:12]}_{_settings_digest()}"
     if oracle:
         log("ORACLE MATCHES: the 3D-2D matches are made from the ground-truth poses (with noise and 20% outliers),"
             " not by the network; this checks pnp, refine and evaluate only.")
@@ -112,6 +128,7 @@ def run(work: str | Path | None = None, model: str | Path | None = None, oracle:
     after = evaluate.run(evaluate.EvalConfig(), final, scene_dir / "gt_test.txt", out / "metrics.json",
                          plot=out / "cdf.png", scene_name="demo room")
     info = json.loads((scene_dir / "demo.json").read_text())
-    return {"oracle": oracle, "work": str(work), "pnp": before, "final": after, "metrics": str(out / "metrics.json"),
+    return {"oracle": oracle, "work": str(work), "run_dir": str(out), "pnp": before, "final": after,
+            "metrics": str(out / "metrics.json"),
             "plot": str(out / "cdf.png"), "model": None if oracle else str(model),
             "scene": {"gaussians": info["gaussians"], "queries": len(info["queries"])}}

@@ -1,5 +1,6 @@
 """localize, merge and demo end to end."""
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -67,8 +68,27 @@ def test_demo_with_oracle_matches(demo_work):
     res = json.loads(r.stdout)
     assert res["oracle"] and res["final"]["num_localized"] == 19
     assert res["pnp"]["median_t_cm"] < 0.1 and res["final"]["median_t_cm"] < 0.1  # sub-millimetre
-    assert (demo_work / "oracle" / "cdf.png").exists()
-    assert set(read_poses(demo_work / "oracle" / "poses.txt")) == set(read_poses(demo_work / "scene" / "gt_test.txt"))
+    run_dir = Path(res["run_dir"])
+    assert run_dir.parent == demo_work and (run_dir / "cdf.png").exists()
+    assert set(read_poses(run_dir / "poses.txt")) == set(read_poses(demo_work / "scene" / "gt_test.txt"))
+
+
+def test_demo_folder_follows_the_stages_default_settings(monkeypatch):
+    """A demo rerun after an upgrade that changed a stage's default gets a new folder: its old artifacts, made
+    with the old settings, would be refused on resume (and the demo has no --overwrite)."""
+    from dataclasses import dataclass
+
+    from stages import demo, pnp
+
+    before = demo._settings_digest()
+    assert demo._settings_digest() == before  # stable
+
+    @dataclass(frozen=True)
+    class Changed(pnp.PnPConfig):
+        visibility_passes: int = 1
+
+    monkeypatch.setattr(pnp, "PnPConfig", Changed)
+    assert demo._settings_digest() != before
 
 
 def test_the_shipped_model_is_there_and_small():
@@ -140,7 +160,8 @@ def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_def
     assert res["final"]["num_queries"] == 19 and res["pnp"]["num_queries"] == 19
     assert res["final"]["recall"]["5cm_5deg"] >= 0.5
     assert "ORACLE" not in r.stderr and "before refine" in r.stderr and "after refine" in r.stderr
-    with h5py.File(demo_work / f"run_{sha256_file(room)[:12]}" / "matches.h5") as f:  # the network's matches
+    assert Path(res["run_dir"]).name.startswith(f"run_{sha256_file(room)[:12]}_")
+    with h5py.File(Path(res["run_dir"]) / "matches.h5") as f:  # the network's matches
         found = []
         f.visititems(lambda name, obj: found.append(name) if name.endswith("/keypoints") else None)
         assert len(found) == 19 and f.attrs["model_id"] == sha256_file(room)
