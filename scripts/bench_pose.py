@@ -74,12 +74,34 @@ def _room(d: str) -> Path:
     return out
 
 
+def hidden_problem(depth_HW: np.ndarray, cam, M: np.ndarray, rng, n_seen: int = 300, n_hidden: int = 150,
+                   shift_px: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Matches of a view whose z-depth render is ``depth_HW`` (camera ``cam`` at ``M``): -> keypoints (N, 2) and
+    world points (N, 3). The first ``n_seen`` points lie on the surface the render shows (keypoints at their
+    projection + 1 px noise); the other ``n_hidden`` are 1.5x deeper on the same rays, hidden behind it, with their
+    keypoints all ``shift_px`` to the right: consistent enough with the true pose to stay RANSAC inliers and pull
+    the pose off, as a network's matches of points the view does not see. (tests/test_pnp_evaluate.py uses it too.)"""
+    from stages.raster import camera_intrinsics
+
+    K, _, _, _ = camera_intrinsics(cam)
+    n = n_seen + n_hidden
+    vv, uu = np.nonzero(depth_HW > 0)
+    pick = rng.choice(len(uu), n, replace=False)
+    u, v = uu[pick] + 0.5, vv[pick] + 0.5  # pixel centres
+    Xc = np.c_[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(n)] * depth_HW[vv[pick], uu[pick], None]
+    Xc[n_seen:] *= 1.5
+    X = (Xc - M[:, 3]) @ M[:, :3]
+    kp = np.c_[u, v] + rng.normal(0, 1.0, (n, 2))
+    kp[n_seen:, 0] += shift_px
+    return kp, X
+
+
 def bench_pnp_visibility(args) -> str:
     from stages.evaluate import pose_errors
     from stages.gaussians import load_gaussians
     from stages.geometry import read_poses, read_queries
     from stages.pnp import PnPConfig, solve, solve_visible
-    from stages.raster import camera_intrinsics, render
+    from stages.raster import render
 
     cfg = PnPConfig(max_error=8.0)
     t_plain, t_vis, e_plain, e_vis = [], [], [], []
@@ -90,17 +112,8 @@ def bench_pnp_visibility(args) -> str:
         for name, pose in read_poses(out / "gt_test.txt").items():
             cam, M = cams[name], np.asarray(pose.matrix())
             depth = render(g, cam, M).depth_HW
-            K, _, _, _ = camera_intrinsics(cam)
             for seed in range(args.repeat):
-                rng = np.random.default_rng(seed)
-                vv, uu = np.nonzero(depth > 0)
-                pick = rng.choice(len(uu), 450, replace=False)
-                u, v = uu[pick] + 0.5, vv[pick] + 0.5
-                Xc = np.c_[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(450)] * depth[vv[pick], uu[pick], None]
-                Xc[300:] *= 1.5  # hidden behind the surface, on the same rays
-                X = (Xc - M[:, 3]) @ M[:, :3]
-                kp = np.c_[u, v] + rng.normal(0, 1.0, (450, 2))
-                kp[300:, 0] += 3.0
+                kp, X = hidden_problem(depth, cam, M, np.random.default_rng(seed))
                 solve_visible(kp, X, cam, cfg, g)  # warm-up (numba)
                 for fn, ts, es in ((lambda: solve(kp, X, cam, cfg), t_plain, e_plain),
                                    (lambda: solve_visible(kp, X, cam, cfg, g), t_vis, e_vis)):
@@ -110,8 +123,8 @@ def bench_pnp_visibility(args) -> str:
                     es.append(pose_errors(r.cam_from_world, M) if r.success else (np.inf, np.inf))
         n = len(g)
     rows = []
-    for label, ts, es in (("PnP on every match", t_plain, e_plain),
-                          (f"visibility re-solve, {cfg.visibility_passes} passes (depth render + PnP each)", t_vis, e_vis)):
+    vis = f"visibility re-solve, {cfg.visibility_passes} passes (depth render + PnP each)"
+    for label, ts, es in (("PnP on every match", t_plain, e_plain), (vis, t_vis, e_vis)):
         e = np.array(es)
         rows.append(f"| {label} | {1000 * np.median(ts):.0f} ms | {100 * np.median(e[:, 0]):.2f} cm | "
                     f"{np.median(e[:, 1]):.3f}° |")

@@ -8,7 +8,8 @@ For each test view (evenly spaced, at most --views), with the ground-truth pose 
 - fine level on ground-truth cells: median error of the fine expectation against the projected point, beside
   the error of the plain cell centre, and the median heatmap variance (per axis; a uniform 8 px cell is 5.3);
 - coarse level: of the mutual nearest neighbours at theta = 0 and at the model's theta_c, the share in the exact
-  cell, within one cell and of points not visible in the view (out of it, occluded or off the depth by > 5 cm), their median confidence for correct (exact cell) and wrong (> 1 cell off) matches;
+  cell, within one cell and of points not visible in the view (out of it, occluded or off the rendered depth by
+  more than 5 %), their median confidence for correct (exact cell) and wrong (> 1 cell off) matches;
   and where the fine level then puts them: the share within 2 and 4 network px of the truth, the median error
   of those in the exact cell and of those one cell off (can the fine window reach a neighbour's point?);
 - PnP on the network's matches at the model's theta_c with a few thresholds (network pixels x resize factor):

@@ -250,29 +250,25 @@ def test_pnp_anatomy_script_measures_matches_against_truth(tmp_path, rng):
         mod.analyse(tmp_path, gt_txt, score_cuts=(1.5,))
 
 
-def _seen_and_hidden(small_room, rng, n_seen=300, n_hidden=150, shift_px=3.0):
-    """A test view of the synthetic room: scene points on the surface its depth render shows (keypoints at their
-    projection + 1 px noise), and points 1.5x deeper on the same rays, hidden behind that surface, whose
-    keypoints are all displaced by ``shift_px`` along x: consistent enough with the true pose to stay RANSAC
-    inliers and pull the pose off."""
+def _seen_and_hidden(small_room, rng):
+    """A test view of the synthetic room and its matches (scripts/bench_pose.py's ``hidden_problem``): 300 of points
+    on the surface its depth render shows, then 150 of points hidden behind it with keypoints 3 px off."""
+    import importlib.util
+    from pathlib import Path
+
     from stages.gaussians import load_gaussians
     from stages.geometry import read_queries
-    from stages.raster import camera_intrinsics, render
+    from stages.raster import render
 
+    path = Path(__file__).resolve().parents[1] / "scripts" / "bench_pose.py"
+    spec = importlib.util.spec_from_file_location("bench_pose", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
     name, pose = next(iter(read_poses(small_room / "gt_test.txt").items()))
     cam = read_queries(small_room / "queries_with_intrinsics.txt")[name]
     g = load_gaussians(small_room / "scene.ply")
     M = pose.matrix()
-    depth = render(g, cam, M).depth_HW
-    K, _, _, _ = camera_intrinsics(cam)
-    vv, uu = np.nonzero(depth > 0)
-    pick = rng.choice(len(uu), n_seen + n_hidden, replace=False)
-    u, v = uu[pick] + 0.5, vv[pick] + 0.5  # pixel centres
-    Xc = np.c_[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))] * depth[vv[pick], uu[pick], None]
-    Xc[n_seen:] *= 1.5
-    X = (Xc - M[:, 3]) @ M[:, :3]
-    kp = np.c_[u, v] + rng.normal(0, 1.0, (len(u), 2))
-    kp[n_seen:, 0] += shift_px
+    kp, X = bench.hidden_problem(render(g, cam, M).depth_HW, cam, M, rng)
     return name, cam, M, g, kp, X
 
 
@@ -316,7 +312,8 @@ def test_pnp_run_with_the_scene_records_the_check_and_refuses_another_scene(smal
     default = pnp.PnPConfig()
     with open_h5(tmp_path / "v.h5", "poses") as f:
         c = read_meta(f)["config"]
-        assert (c["visibility_passes"], c["visibility_tol"]) == (default.visibility_passes, default.visibility_tol) > (0, 0)
+        assert (c["visibility_passes"], c["visibility_tol"]) == (default.visibility_passes, default.visibility_tol)
+        assert default.visibility_passes > 0
         assert "scene_ply" in read_meta(f)["inputs"]
         visible = f[name]["visible_mask"][...]
     with open_h5(tmp_path / "p.h5", "poses") as f:
