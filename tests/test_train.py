@@ -263,6 +263,20 @@ def test_heatmap_fine_loss_trains_and_jittered_windows_are_neighbours(tiny_synth
     assert (d[inner] == 1).all()  # every window moved (at the border, a move off the grid is clipped back)
     off = make_trainer(tiny_synth, tmp_path / "off")
     np.testing.assert_array_equal(off._fine_cells(cells, np.random.default_rng(0)), cells)
+    # fine_jitter_reach: only to a neighbour whose window holds the point, so that the target is in the window
+    reach = make_trainer(tiny_synth, tmp_path / "reach", fine_jitter=1.0, fine_jitter_reach=True)
+    rng = np.random.default_rng(1)
+    xy = np.stack([cells % wc, cells // wc], 1) * 8 + rng.uniform(0, 8, (len(cells), 2))
+    moved = reach._fine_cells(cells, rng, xy)
+    fine = reach.model.fine
+    origin = np.stack([moved % wc, moved // wc], 1) * 8 - 2 * fine._pads()[0]
+    assert ((xy >= origin) & (xy < origin + 2 * fine.window)).all()
+    d = np.maximum(np.abs(moved % wc - cells % wc), np.abs(moved // wc - cells // wc))
+    assert (d[inner] == 1).all()
+    side = np.sign(moved % wc - cells % wc)  # left or right, as the point lies left or right of the cell centre
+    right = xy[:, 0] - (cells % wc) * 8 >= 4
+    assert (side[inner & right] >= 0).all() and (side[inner & ~right] <= 0).all()
+    assert (side[inner] != 0).any() and (side[inner] == 0).any()  # both kinds of move happen
 
 
 def test_resume_takes_the_same_next_step(tiny_synth, tmp_path):

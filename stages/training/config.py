@@ -47,7 +47,7 @@ def recipe_image_size(preset: str, point_layout: str) -> tuple[int, int] | None:
 # run's trajectory and a resumed old run stay what they were).
 LEGACY = dict(schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
               negatives=0.0, minutes=None, frame_aug=0.0, amp=None, fine_target="l2",
-              fine_jitter=0.0, freeze_scene_stage0=False)
+              fine_jitter=0.0, fine_jitter_reach=False, freeze_scene_stage0=False)
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,8 @@ class TrainConfig:
     fine_target: str = "l2"      # l2: LoFTR's ||x - x_gt|| / sigma^2 on the expected position (the paper) | ce:
     #                              cross-entropy of the heatmap with the target's bilinear split over fine pixels
     fine_jitter: float = 0.0     # probability that a fine training window is a neighbour of the point's cell
+    fine_jitter_reach: bool = False  # only to a neighbour whose window contains the point (the three on the
+    #                                  point's side of its cell centre for the 8-wide centred window)
     negatives: float = 1.0       # weight of the dustbin terms (points not seen, cells showing none; dustbin models)
     schedule: str = "cosine"     # constant | cosine (to final_lr x lr at the end of --minutes, or of the epochs)
     warmup_steps: int = 20       # linear warm-up from lr / warmup_steps

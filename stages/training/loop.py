@@ -207,19 +207,32 @@ class Trainer:
             return contextlib.nullcontext()
         return torch.autocast(device_type=str(self.device).split(":")[0], dtype=torch.bfloat16)
 
-    def _fine_cells(self, cells: np.ndarray, rng) -> np.ndarray:
+    def _fine_cells(self, cells: np.ndarray, rng, xy: np.ndarray | None = None) -> np.ndarray:
         """The coarse cells whose fine windows train the fine level: each ground-truth cell, or with probability
         ``fine_jitter`` one of its 8 neighbours (inside the grid), as a coarse match one cell off gives it at
-        test time; the target stays the point's true position."""
+        test time; the target stays the point's true position ``xy`` (network px). With ``fine_jitter_reach``
+        only a neighbour whose window contains the point (none: the cell stays)."""
         p = self.cfg.fine_jitter
         if p <= 0 or len(cells) == 0:
             return cells
         wc, hc = self.net_wh[0] // 8, self.net_wh[1] // 8
         offs = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dx or dy])
-        d = offs[rng.integers(0, 8, len(cells))] * (rng.random(len(cells)) < p)[:, None]
-        cx = np.clip(cells % wc + d[:, 0], 0, wc - 1)
-        cy = np.clip(cells // wc + d[:, 1], 0, hc - 1)
-        return cy * wc + cx
+        cx, cy = cells % wc, cells // wc
+        nx, ny = cx[:, None] + offs[None, :, 0], cy[:, None] + offs[None, :, 1]  # (G, 8)
+        ok = np.ones(nx.shape, bool)
+        if self.cfg.fine_jitter_reach:
+            fine = self.model.fine
+            lo = -2.0 * fine._pads()[0]  # a window's first image pixel, from its cell's corner
+            for n, v in ((nx, xy[:, 0]), (ny, xy[:, 1])):
+                ok &= (v[:, None] >= 8 * n + lo) & (v[:, None] < 8 * n + lo + 2 * fine.window)
+            ok &= (nx >= 0) & (nx < wc) & (ny >= 0) & (ny < hc)
+        # one allowed neighbour at random per cell (Gumbel-free: a random key, masked, arg-max)
+        key = np.where(ok, rng.random(ok.shape), -1.0)
+        k = key.argmax(1)
+        move = (rng.random(len(cells)) < p) & ok[np.arange(len(cells)), k]
+        sx = np.where(move, nx[np.arange(len(cells)), k], cx)
+        sy = np.where(move, ny[np.arange(len(cells)), k], cy)
+        return np.clip(sy, 0, hc - 1) * wc + np.clip(sx, 0, wc - 1)
 
     def train_step(self, epoch: int, k: int, update: bool = True) -> dict:
         """Step k of epoch: one scene encoding, ``batch_size`` views; returns the logged numbers.
@@ -256,7 +269,7 @@ class Trainer:
                             cfg.abs_tol_voxels * voxel, net_from_img=A)
             sel = rng.permutation(len(gt.i_ids))[: cfg.max_fine] if train_fine else np.zeros(0, int)
             fsel.append(sel + sum(len(x) for x in gi))
-            fcell.append(self._fine_cells(gt.i_ids[sel], rng))
+            fcell.append(self._fine_cells(gt.i_ids[sel], rng, gt.xy[sel]))
             gb.append(np.full(len(gt.i_ids), b))
             gi.append(gt.i_ids)
             gj.append(gt.j_ids)
