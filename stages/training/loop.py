@@ -226,7 +226,7 @@ class Trainer:
             for n, v in ((nx, xy[:, 0]), (ny, xy[:, 1])):
                 ok &= (v[:, None] >= 8 * n + lo) & (v[:, None] < 8 * n + lo + 2 * fine.window)
             ok &= (nx >= 0) & (nx < wc) & (ny >= 0) & (ny < hc)
-        # one allowed neighbour at random per cell (Gumbel-free: a random key, masked, arg-max)
+        # one allowed neighbour per cell, uniformly: a random key for each allowed one, the largest wins
         key = np.where(ok, rng.random(ok.shape), -1.0)
         k = key.argmax(1)
         move = (rng.random(len(cells)) < p) & ok[np.arange(len(cells)), k]
