@@ -111,10 +111,9 @@ def bench_pnp_visibility(args) -> str:
         cams = read_queries(out / "queries_with_intrinsics.txt")
         for name, pose in read_poses(out / "gt_test.txt").items():
             cam, M = cams[name], np.asarray(pose.matrix())
-            depth = render(g, cam, M).depth_HW
+            depth = render(g, cam, M).depth_HW  # also the warm-up of the renderer's numba kernels
             for seed in range(args.repeat):
                 kp, X = hidden_problem(depth, cam, M, np.random.default_rng(seed))
-                solve_visible(kp, X, cam, cfg, g)  # warm-up (numba)
                 for fn, ts, es in ((lambda: solve(kp, X, cam, cfg), t_plain, e_plain),
                                    (lambda: solve_visible(kp, X, cam, cfg, g), t_vis, e_vis)):
                     t = time.perf_counter()
