@@ -593,8 +593,9 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     one warm-up step later, its weights are the shipped ones to within the step's size (random weights are not);
     `--init-from none`, a --set that changes the architecture, or --backbone-weights give random weights and
     say so; the adaptive point layout starts from the shipped object model (and `--init-from default` still
-    fine-tunes the default model under it: no weight depends on the layout); a folder made with random weights
-    resumes under the auto default."""
+    fine-tunes the default model under it: no weight depends on the layout); a dustbin, a head that only adds a
+    weight, neither blocks a start nor is needed by one; a folder made with random weights resumes under the auto
+    default."""
     import json
 
     from safetensors.torch import load_file
@@ -645,6 +646,16 @@ def test_cli_starts_from_the_shipped_model_unless_told_or_its_architecture_diffe
     out, init, drift = run("temp", "--set", "temperature=0.05")  # no weight depends on the score's scale either
     assert init == digest and drift < 1e-3 and "starting from the shipped default model" in out
     assert json.loads((tmp_path / "temp" / "last.json").read_text())["model"]["temperature"] == 0.05
+    # a head that only adds weights (the dustbin's score) starts from the shipped model with the head at its
+    # initial value, and a model with the head fine-tunes a run without it (its head left out)
+    out, init, drift = run("bin", "--set", "dustbin=true")
+    assert init == digest and drift < 1e-3 and "starting from the shipped default model" in out
+    binned = load_file(str(tmp_path / "bin" / "last.safetensors"))
+    assert "coarse.bin_score" not in shipped and abs(binned["coarse.bin_score"].item() - 1.0) < 2e-3
+    out, init, drift = run("unbin", "--init-from", str(tmp_path / "bin" / "last.safetensors"), "--set",
+                           "dustbin=false")
+    assert init == sha256_file(tmp_path / "bin" / "last.safetensors") and drift < 3e-3
+    assert "coarse.bin_score" not in load_file(str(tmp_path / "unbin" / "last.safetensors"))
     (tmp_path / "imagenet.safetensors").write_bytes(b"")  # not read: the message comes before the model is built
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(tmp_path / "bb"), "--minutes", "0",
                                  "--backbone-weights", str(tmp_path / "imagenet.safetensors")])

@@ -21,6 +21,11 @@ SAMPLING = ("num_points", "num_gaussians")  # how many scene points and Gaussian
 # settings of how the coarse scores are scaled, not of any weight: a run fine-tunes from a model trained under
 # another value (``--init-from auto`` included) and takes its own
 SCORE_ONLY = ("temperature",)
+# settings that add parameters of their own to the model and change no other: a start made without one fine-tunes
+# with it (the new parameters at their initial values) and a start made with one fine-tunes without it (its own are
+# left out); ``HEAD_KEYS`` names their weights
+ADDED_HEADS = ("dustbin",)
+HEAD_KEYS = {"dustbin": ("coarse.bin_score",)}
 
 
 def save(tr, tag: str = "last") -> Path | None:
@@ -47,7 +52,8 @@ def save(tr, tag: str = "last") -> Path | None:
 def architecture_diff(saved, mcfg, same_layout: bool = False) -> list[str]:
     """The model settings in which a saved model's config and a run's differ, the inference-only, score-only and
     sampling ones aside and, unless ``same_layout``, the layout (empty: the saved weights fit the run's model)."""
-    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + SCORE_ONLY + SAMPLING + (() if same_layout else LAYOUT)}
+    keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + SCORE_ONLY + SAMPLING + ADDED_HEADS +
+            (() if same_layout else LAYOUT)}
     return _differing(saved.with_(**keep).to_json(), mcfg.to_json())
 
 
@@ -95,7 +101,8 @@ def resume(tr, tag: str = "last") -> bool:
 def init_weights(tr, path: Path) -> None:
     """Start from a trained model's weights (fine-tuning; a fresh optimizer). Its architecture must be the
     run's: the same config apart from inference, score and input settings (INFERENCE_ONLY, SCORE_ONLY,
-    LAYOUT, SAMPLING), which no weight depends on."""
+    LAYOUT, SAMPLING), which no weight depends on, and heads that only add weights (ADDED_HEADS: a head the
+    checkpoint lacks keeps the run's initial values, one the run lacks is left out)."""
     from ..artifacts import sha256_file
     from ..nets.config import ModelConfig
     from ..nets.weights import checkpoint_paths, load_model, read_model_json
@@ -108,7 +115,11 @@ def init_weights(tr, path: Path) -> None:
     if tr.cfg.init_from != digest:
         raise InputError("--init-from: the config records another checkpoint", path)
     model, _ = load_model(path, tr.device)
-    tr.model.load_state_dict(model.state_dict())
+    heads = {k for h in ADDED_HEADS if getattr(saved, h) != getattr(tr.mcfg, h) for k in HEAD_KEYS[h]}
+    state = {k: v for k, v in model.state_dict().items() if k not in heads}
+    missing, unexpected = tr.model.load_state_dict(state, strict=False)
+    if set(missing) - heads or unexpected:  # HEAD_KEYS out of step with the model (a bug, not the user's)
+        raise RuntimeError(f"--init-from: weights left unloaded {sorted(missing)}, unused {sorted(unexpected)}")
 
 
 def snapshot(tr) -> Path | None:
