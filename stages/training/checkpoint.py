@@ -50,8 +50,9 @@ def save(tr, tag: str = "last") -> Path | None:
 
 
 def architecture_diff(saved, mcfg, same_layout: bool = False) -> list[str]:
-    """The model settings in which a saved model's config and a run's differ, the inference-only, score-only and
-    sampling ones aside and, unless ``same_layout``, the layout (empty: the saved weights fit the run's model)."""
+    """The model settings in which a saved model's config and a run's differ, the inference-only, score-only,
+    sampling and added-head ones aside and, unless ``same_layout``, the layout (empty: the saved weights fit the
+    run's model, ``init_weights`` adding or leaving out the heads)."""
     keep = {k: getattr(mcfg, k) for k in INFERENCE_ONLY + SCORE_ONLY + SAMPLING + ADDED_HEADS +
             (() if same_layout else LAYOUT)}
     return _differing(saved.with_(**keep).to_json(), mcfg.to_json())
