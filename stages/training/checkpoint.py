@@ -23,9 +23,8 @@ SAMPLING = ("num_points", "num_gaussians")  # how many scene points and Gaussian
 SCORE_ONLY = ("temperature",)
 # settings that add parameters of their own to the model and change no other: a start made without one fine-tunes
 # with it (the new parameters at their initial values) and a start made with one fine-tunes without it (its own are
-# left out); ``HEAD_KEYS`` names their weights
+# left out)
 ADDED_HEADS = ("dustbin",)
-HEAD_KEYS = {"dustbin": ("coarse.bin_score",)}
 
 
 def save(tr, tag: str = "last") -> Path | None:
@@ -116,11 +115,11 @@ def init_weights(tr, path: Path) -> None:
     if tr.cfg.init_from != digest:
         raise InputError("--init-from: the config records another checkpoint", path)
     model, _ = load_model(path, tr.device)
-    heads = {k for h in ADDED_HEADS if getattr(saved, h) != getattr(tr.mcfg, h) for k in HEAD_KEYS[h]}
-    state = {k: v for k, v in model.state_dict().items() if k not in heads}
-    missing, unexpected = tr.model.load_state_dict(state, strict=False)
-    if set(missing) - heads or unexpected:  # HEAD_KEYS out of step with the model (a bug, not the user's)
-        raise RuntimeError(f"--init-from: weights left unloaded {sorted(missing)}, unused {sorted(unexpected)}")
+    own, state = tr.model.state_dict(), model.state_dict()
+    heads = set(own) ^ set(state)  # the weights of the heads only one of the two has (the rest is alike, above)
+    if heads and all(getattr(saved, h) == getattr(tr.mcfg, h) for h in ADDED_HEADS):  # a bug, not the user's
+        raise RuntimeError(f"--init-from: the checkpoint's weights and the run's differ in {sorted(heads)}")
+    tr.model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=not heads)
 
 
 def snapshot(tr) -> Path | None:
