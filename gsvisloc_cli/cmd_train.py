@@ -96,6 +96,7 @@ def train_cmd(
     from stages.devices import resolve_device
     from stages.errors import InputError
     from stages.train import TrainConfig, Trainer, init_distributed
+    from stages.training.config import LEGACY, RESUME_KEEPS
 
     from .console import err, print_json, warn
 
@@ -110,9 +111,10 @@ def train_cmd(
     recorded = saved["train"]["config"] if saved is not None else None
     if (output / "last.safetensors").exists() and not resume:
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
-    if recorded is not None and "freeze_scene_stage0" not in train_set:
-        # a folder made before the setting's auto default (or without it) resumes with what it recorded
-        train_set["freeze_scene_stage0"] = recorded.get("freeze_scene_stage0", False)
+    for key in RESUME_KEEPS if recorded is not None else ():
+        # a folder made before the recipe's value of the setting (or before the setting) resumes with what it
+        # recorded, unless told otherwise
+        train_set.setdefault(key, recorded.get(key, LEGACY[key]))
 
     def train_config(init_digest: str | None) -> TrainConfig:
         return TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,

@@ -121,6 +121,11 @@ def test_the_recipe_gives_the_learning_rate_unless_one_is_given_fine_tuning_too(
     assert TrainConfig.for_preset("cpu", init_from="ab" * 32).lr == 1e-3
     assert TrainConfig.for_preset("cpu", init_from="ab" * 32, lr=2e-3).lr == 2e-3
     assert TrainConfig.for_preset("paper", init_from="ab" * 32).lr == 1e-4
+    # the cpu recipe trains the fine level on neighbour windows that hold the point too (H-FR); the paper's does not
+    cpu, paper = TrainConfig.for_preset("cpu"), TrainConfig.for_preset("paper")
+    assert (cpu.fine_jitter, cpu.fine_jitter_reach) == (0.3, True)
+    assert (paper.fine_jitter, paper.fine_jitter_reach) == (0.0, False)
+    assert TrainConfig.for_preset("cpu", fine_jitter=0.0).fine_jitter == 0.0
     # the first KPConv stage: frozen when the cpu recipe fine-tunes, never by the paper's recipe nor in a run from
     # before the setting existed; the resolved value is what a resume compares
     from stages.training.config import trajectory
@@ -560,15 +565,18 @@ def test_cli_init_from_default_names_the_shipped_model(tiny_synth, tmp_path):
     assert meta["train"]["config"]["freeze_scene_stage0"] is None and s1
     assert all(torch.equal(after[k], before[k]) for k in s1)
     assert any(not torch.equal(after[k], before[k]) for k in after if k.startswith("scene_encoder.s2."))
-    # a fine-tuning folder made before that default (all trained; no such key) resumes as it was, not refused
+    # a fine-tuning folder made before that default (all trained; no such key) and before the recipe's fine
+    # jitter resumes as it was, not refused
     old = tmp_path / "old"
     args = ["train", "--scenes", str(tiny_synth), "-o", str(old), "--image-size", "160x120", "--minutes", "0", "-q"]
-    assert CliRunner().invoke(app, args + ["--set", "freeze_scene_stage0=false"]).exit_code == 0
+    assert CliRunner().invoke(app, args + ["--set", "freeze_scene_stage0=false", "--set", "fine_jitter=0",
+                                           "--set", "fine_jitter_reach=false"]).exit_code == 0
     meta = json.loads((old / "last.json").read_text())
     del meta["train"]["config"]["freeze_scene_stage0"]
     (old / "last.json").write_text(json.dumps(meta))
     r = CliRunner().invoke(app, args + ["--resume"])
     assert r.exit_code == 0, r.output
+    assert json.loads((old / "last.json").read_text())["train"]["config"]["fine_jitter"] == 0.0
     # while a frozen run asked to train the stage on resume is refused, saying why
     r = CliRunner().invoke(app, ["train", "--scenes", str(tiny_synth), "-o", str(run), "--image-size", "160x120",
                                  "--minutes", "0", "--init-from", "default", "--resume", "-q", "--set",

@@ -13,11 +13,13 @@ MODES = ("single", "multi", "cross")
 # sigma 2 px (4 was behind on a room and the orbit object at equal steps), the fine level trained by a cross-entropy
 # on its heatmap (F1: PnP ahead of LoFTR's loss on the same views; geometric augmentation and dustbin
 # negatives exist; neither was shown to pay within 30 minutes, dustbins measurably slowed learning:
-# EXPERIMENTS.md); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4):
+# EXPERIMENTS.md); 30 % of the fine level's training windows moved to a neighbour cell whose window holds the point
+# (H-FR: one-cell-off matches 2.2 / 2.9 px from the truth against 3.3 / 5.4 px on two rooms, PnP ahead or level at no
+# step cost; level on an object); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4):
 # batch 1, Adam 1e-4, constant, 100 epochs, colour jitter only, LoFTR's fine loss.
 RECIPES = {
     "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0, fine_target="ce",
-                soft_sigma=2.0),
+                soft_sigma=2.0, fine_jitter=0.3, fine_jitter_reach=True),
     "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0,
                   fine_target="l2", freeze_scene_stage0=False),
 }
@@ -48,6 +50,10 @@ def recipe_image_size(preset: str, point_layout: str) -> tuple[int, int] | None:
 LEGACY = dict(schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
               negatives=0.0, minutes=None, frame_aug=0.0, amp=None, fine_target="l2",
               fine_jitter=0.0, fine_jitter_reach=False, freeze_scene_stage0=False)
+
+# Recipe settings that a resumed run takes from its folder unless told (so that a run begun under an earlier recipe
+# default goes on as it began, instead of being refused as a run of other settings).
+RESUME_KEEPS = ("freeze_scene_stage0", "fine_jitter", "fine_jitter_reach")
 
 
 @dataclass(frozen=True)
