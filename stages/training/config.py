@@ -14,9 +14,9 @@ MODES = ("single", "multi", "cross")
 # on its heatmap (F1: PnP ahead of LoFTR's loss on the same views; geometric augmentation and dustbin
 # negatives exist; neither was shown to pay within 30 minutes, dustbins measurably slowed learning:
 # EXPERIMENTS.md); 30 % of the fine level's training windows moved to a neighbour cell whose window holds the point
-# (H-FR: one-cell-off matches 2.2 / 2.9 px from the truth against 3.3 / 5.4 px on two rooms, PnP ahead or level at no
-# step cost; level on an object); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting (section 4):
-# batch 1, Adam 1e-4, constant, 100 epochs, colour jitter only, LoFTR's fine loss.
+# (H-FR: one-cell-off matches 2.2 / 2.9 px from the truth against 3.3 / 5.4 px on two rooms, PnP ahead at equal steps,
+# no step cost; level on an object); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting
+# (section 4): batch 1, Adam 1e-4, constant, 100 epochs, colour jitter only, LoFTR's fine loss.
 RECIPES = {
     "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0, fine_target="ce",
                 soft_sigma=2.0, fine_jitter=0.3, fine_jitter_reach=True),
