@@ -96,7 +96,7 @@ def train_cmd(
     from stages.devices import resolve_device
     from stages.errors import InputError
     from stages.train import TrainConfig, Trainer, init_distributed
-    from stages.training.config import LEGACY, RESUME_KEEPS
+    from stages.training.config import RESUME_KEEPS
 
     from .console import err, print_json, warn
 
@@ -111,10 +111,12 @@ def train_cmd(
     recorded = saved["train"]["config"] if saved is not None else None
     if (output / "last.safetensors").exists() and not resume:
         raise InputError("holds a run already: pass --resume to continue it, or choose another -o", output)
-    for key in RESUME_KEEPS if recorded is not None else ():
-        # a folder made before the recipe's value of the setting (or before the setting) resumes with what it
-        # recorded, unless told otherwise
-        train_set.setdefault(key, recorded.get(key, LEGACY[key]))
+    if recorded is not None:
+        # a folder made before the recipe's value of a setting (or before the setting: from_json fills in what the
+        # run then had) resumes with what it recorded, unless told otherwise
+        then = TrainConfig.from_json(recorded)
+        for key in RESUME_KEEPS:
+            train_set.setdefault(key, getattr(then, key))
 
     def train_config(init_digest: str | None) -> TrainConfig:
         return TrainConfig.for_preset(preset, mode=mode, epochs=epochs, lr=lr, batch_size=batch_size, image_width=w,
