@@ -52,12 +52,14 @@ def demo_cmd(
     res["what"] = title
     if not quiet:
         t = Table(box=box.SIMPLE_HEAD, title=f"demo room, {res['scene']['queries']} held-out views: {title}", title_justify="left",
-                  caption="before refine: PnP on the matches; after: GS-CPR, "
+                  caption="before refine: PnP on the matches; guided: PnP on the matches made again around "
+                          "those poses (network only); after: GS-CPR, "
                           f"{refine_iterations} iterations; recall within each threshold",
                   caption_justify="left")
         for c in ("", "localized", "median", "<1cm,1°", "<5cm,5°", "<10cm,5°"):
             t.add_column(c, no_wrap=True)
-        for label, m in (("before refine", res["pnp"]), ("after refine", res["final"])):
+        rows = (("before refine", res["pnp"]), ("guided, before refine", res["guided"]), ("after refine", res["final"]))
+        for label, m in ((label, m) for label, m in rows if m is not None):
             r = m["recall"]
             t.add_row(label, f"{m['num_localized']}/{m['num_queries']}",
                       f"{_num(m['median_t_cm'])} cm, {_num(m['median_r_deg'])}°", f"{100 * r['1cm_1deg']:.0f}%",

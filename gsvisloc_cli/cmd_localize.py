@@ -27,6 +27,10 @@ def localize_cmd(
     visibility_passes: int = typer.Option(2, help="PnP solved again this many times on the matches whose scene "
                                           "point the 3DGS shows at the latest pose (see pnp --scene; 0: PnP on "
                                           "every match)."),
+    guided: bool = typer.Option(True, "--guided/--no-guided", help="Match again around the PnP poses (the "
+                                "network's fine level places each point the 3DGS shows there in the cell the pose "
+                                "projects it to) and solve PnP again; refinement starts from these poses "
+                                "(poses_guided.txt; poses_pnp.txt keeps the first PnP's)."),
     threshold: Optional[float] = ThresholdOpt,
     fine_readout: Optional[str] = typer.Option(None, "--fine-readout", help="A fine match's position: mean (the "
                                                "heatmap's expectation) or peak (near its maximum); default: the "
@@ -61,7 +65,7 @@ def localize_cmd(
     cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, image_width=w,
                                   image_height=h, device=device, max_image_pixels=max_image_pixels,
                                   fine_readout=fine_readout, scene_samples=scene_samples,
-                                  visibility_passes=visibility_passes)
+                                  visibility_passes=visibility_passes, guided=guided)
     oracle_gt = None
     if oracle_matches:
         from stages import evaluate
@@ -82,9 +86,13 @@ def localize_cmd(
 
         names = sorted(res)  # this run's queries (this shard's with --shard), failures included
         m = evaluate.run(evaluate.EvalConfig(), final, gt, output / "metrics.json", names, plot=output / "cdf.png")
-        m0 = evaluate.run(evaluate.EvalConfig(), paths["poses"], gt, output / "metrics_pnp.json", names)
-        summary["metrics"] = {"pnp": evaluate._json_safe({k: v for k, v in m0.items() if k != "per_query"}),
-                              "final": evaluate._json_safe({k: v for k, v in m.items() if k != "per_query"})}
+        summary["metrics"] = {}
+        for key in ("pnp", "guided"):
+            if paths.get("poses" if key == "pnp" else "poses_guided") is not None:
+                m0 = evaluate.run(evaluate.EvalConfig(), paths["poses" if key == "pnp" else "poses_guided"], gt,
+                                  output / f"metrics_{key}.json", names)
+                summary["metrics"][key] = evaluate._json_safe({k: v for k, v in m0.items() if k != "per_query"})
+        summary["metrics"]["final"] = evaluate._json_safe({k: v for k, v in m.items() if k != "per_query"})
         for n, q in summary["queries"].items():
             q.update(t_cm=m["per_query"][n]["t_cm"], r_deg=m["per_query"][n]["r_deg"])
     if not quiet:
@@ -100,8 +108,7 @@ def localize_cmd(
             t.add_row(*row)
         err.print(t)
         if gt is not None:
-            for k in ("pnp", "final"):
-                mm = summary["metrics"][k]
+            for k, mm in summary["metrics"].items():
                 err.print(f"{k}: median {mm['median_t_cm']} cm / {mm['median_r_deg']}°, "
                           f"{100 * mm['recall']['5cm_5deg']:.1f}% within 5 cm / 5°", soft_wrap=True)
     if json_out:

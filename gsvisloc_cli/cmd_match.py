@@ -66,12 +66,20 @@ def match_cmd(
                                                "model's."),
     image_size: Optional[str] = typer.Option(None, help="Network input WxH (default: the model's, e.g. 480x480)."),
     shard: Optional[str] = typer.Option(None, help="K/N: only every N-th query by sorted name, from K (0-based)."),
+    prior: Optional[Path] = typer.Option(None, "--prior", help="poses.h5 of these queries (from pnp): guided "
+                                         "matching, each point the 3DGS shows at a query's prior pose placed by the "
+                                         "fine level in the cell the pose projects it to (queries the prior did not "
+                                         "localize are matched as usual)."),
+    prior_scene: Optional[Path] = typer.Option(None, "--prior-scene", help="The 3DGS (.ply, .splat, INRIA folder) "
+                                               "for --prior's depth renders, when --scene is an HDF5 file."),
     scene_samples: int = SceneSamplesOpt,
     max_image_pixels: int = MaxPixelsOpt,
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,
     debug: bool = DebugOpt,
 ):
     """Match query images against the scene: 3D-2D correspondences in original-image pixels."""
+    import h5py
+
     from stages import match
 
     from .console import err, kv_table, print_json, progress_bar
@@ -80,9 +88,12 @@ def match_cmd(
     w, h = parse_image_size(image_size)
     cfg = match.MatchConfig(threshold=threshold, image_width=w, image_height=h, device=device,
                             max_image_pixels=max_image_pixels, fine_readout=fine_readout)
+    if prior is not None and prior_scene is None and not (scene.is_file() and h5py.is_hdf5(scene)):
+        prior_scene = scene
     with progress_bar("matching queries", enabled=not quiet) as update:
         path = match.run(cfg, scene, qdict, folder, resolve_model(model), output, overwrite=overwrite,
-                         shard=match.parse_shard(shard), progress=update, scene_samples=scene_samples)
+                         shard=match.parse_shard(shard), progress=update, scene_samples=scene_samples,
+                         prior=prior, prior_scene=prior_scene)
     s = match.summary(path)
     if not quiet:
         err.print(kv_table(f"matches {path}", {

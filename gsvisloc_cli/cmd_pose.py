@@ -117,6 +117,9 @@ def refine_cmd(
                                            "a blend of two surfaces. 0 keeps them."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Write per query: matches coloured by reprojection "
                                                            "error, and query | input-pose render | refined render."),
+    fallback: Optional[Path] = typer.Option(None, "--fallback", help="A second poses.h5 (e.g. the first PnP's, "
+                                            "when POSES are the guided ones): a query none of whose iterations is "
+                                            "accepted is refined again from its pose there."),
     max_image_pixels: int = MaxPixelsOpt,
     overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):
@@ -130,7 +133,7 @@ def refine_cmd(
                               max_depth_spread=max_depth_spread, max_image_pixels=max_image_pixels)
     with progress_bar("refining poses", enabled=not quiet) as update:
         path = refine.run(cfg, poses, scene, images, output, queries, poses_txt, overwrite=overwrite, progress=update,
-                          viz_dir=viz)
+                          viz_dir=viz, fallback=fallback)
     s = pnp.summary(path)
     if not quiet:
         err.print(kv_table(f"refined poses {path}", {"queries": s["num_queries"], "with a pose": s["num_localized"],

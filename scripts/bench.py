@@ -3,6 +3,7 @@
 
     python3 scripts/bench.py prep-gs [--gaussians 1000000] [--repeat 3]
     python3 scripts/bench.py train-step --scene DIR [--train-gaussians 80000] [--variant KEY=VALUE ...]
+    python3 scripts/bench.py guided --scene DIR [--model CKPT]
     python3 scripts/bench.py all
 
 Each case prints a markdown section with the machine, what was measured and whether the target holds.
@@ -270,6 +271,14 @@ def _bench_match(args) -> str:
     return bench_match(args)
 
 
+@case("guided")
+def _bench_guided(args) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_match import bench_guided
+
+    return bench_guided(args)
+
+
 @case("pnp")
 def _bench_pnp(args) -> str:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -308,7 +317,9 @@ def main() -> None:
     ap.add_argument("--gaussians", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--presets", default="cpu,paper", help="match case: which model presets")
-    ap.add_argument("--scene", help="train-step case: the scene folder to train on")
+    ap.add_argument("--scene", help="train-step case: the scene folder to train on; guided case: the scene folder "
+                         "whose held-out queries are localized")
+    ap.add_argument("--model", help="guided case: the checkpoint (default: the shipped model)")
     ap.add_argument("--train-gaussians", type=int, help="train-step case: Gaussians in (default: the cpu preset's; another number is "
                          "another model input, so every column starts from random weights and trains the first "
                          "KPConv stage, as `train` would)")
@@ -316,7 +327,7 @@ def main() -> None:
                     help="train-step case: also time the step with these settings (as `gsvisloc train --set` "
                          "takes them); repeat for several")
     args = ap.parse_args()
-    names = [n for n in sorted(CASES) if n != "train-step" or args.scene] if args.case == "all" else [args.case]
+    names = [n for n in sorted(CASES) if n not in ("train-step", "guided") or args.scene] if args.case == "all" else [args.case]
     print(f"Machine: {machine()}; {time.strftime('%Y-%m-%d')}\n")
     for name in names:
         print(CASES[name](args) + "\n")

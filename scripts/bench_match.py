@@ -82,3 +82,35 @@ def bench_match(args) -> str:
              "FLOPs are counted by `torch.utils.flop_counter` (matmuls, "
              "convolutions, attention).")
     return "\n".join([head, "", *rows, "", notes])
+
+
+def bench_guided(args) -> str:
+    """``localize`` of a scene folder's held-out queries with and without the guided match (no refinement), wall
+    time of each stage from the command's own run, per query."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from stages.geometry import read_queries
+
+    scene = Path(args.scene)
+    n = len(read_queries(scene / "queries_with_intrinsics.txt"))
+    model = ["--model", args.model] if args.model else []
+    rows = ["| localize | wall, 1st run | per query |", "|---|---|---|"]
+    walls = {}
+    with tempfile.TemporaryDirectory() as d:
+        for label, flags in (("--no-guided", ["--no-guided"]), ("guided (default)", [])):
+            cmd = [sys.executable, "-m", "gsvisloc_cli", "localize", "--scene", str(scene / "scene.ply"), "--queries",
+                   str(scene / "queries_with_intrinsics.txt"), "--images", str(scene / "images"), *model,
+                   "-o", str(Path(d) / label.split()[0].strip("-")), "--refine-iterations", "0", "-q", *flags]
+            t = time.perf_counter()
+            subprocess.run(cmd, check=True)
+            walls[label] = time.perf_counter() - t
+            rows.append(f"| {label} | {walls[label]:.1f} s | {walls[label] / n:.2f} s |")
+    extra = walls["guided (default)"] - walls["--no-guided"]
+    head = (f"### guided matching: what the second match and PnP cost ({n} queries of {scene.name}, "
+            f"model {args.model or 'shipped default'})")
+    notes = (f"The guided match and PnP add {extra:.1f} s, {extra / n:.2f} s a query (one more network forward per "
+             "scene sample, a depth render at the prior and a PnP); both runs prepare and encode the scene once.")
+    return "\n".join([head, "", *rows, "", notes])

@@ -6,7 +6,8 @@
 
 Each snapshot (RUN/snapshots/step*.safetensors, and RUN/last.safetensors) goes through `gsvisloc localize`
 (PnP, then GS-CPR refinement) into OUT/step<N>/ (cached: a rerun redoes nothing); the table gives training
-minutes, median cm/° and recall at 5 cm/5° before and after refinement. Writes OUT/learning_curve.{md,json}.
+minutes, median cm/° and recall at 5 cm/5° of the first PnP, of the guided PnP (unless --localize-args
+has --no-guided) and after refinement. Writes OUT/learning_curve.{md,json}.
 """
 from __future__ import annotations
 
@@ -49,8 +50,8 @@ def run():
     ckpts = _checkpoints(a.run, a.checkpoint)
     if not ckpts:
         raise SystemExit(f"{a.run}: no snapshots or last.safetensors")
-    rows = ["| training minutes | step | PnP cm/° | PnP recall 5 cm/5° | refined cm/° | refined recall 5 cm/5° |",
-            "|---|---|---|---|---|---|"]
+    rows = ["| training minutes | step | PnP cm/° | PnP recall 5 cm/5° | guided cm/° | guided recall 5 cm/5° "
+            "| refined cm/° | refined recall 5 cm/5° |", "|---|---|---|---|---|---|---|---|"]
     table = []
     for minutes, step, ckpt in ckpts:
         res = localize(a.scene, ckpt, a.out / f"step{step:06d}", A.split(a.localize_args), log=lambda s: None)
@@ -58,8 +59,8 @@ def run():
         table.append({"minutes": minutes, "step": step, "checkpoint": str(ckpt),
                       **{k: {"median_t_cm": v[0], "median_r_deg": v[1], "recall_5cm_5deg": v[2]} for k, v in cell.items()}})
         f = lambda k: (f"{cell[k][0]:.1f}/{cell[k][1]:.2f}", f"{100 * cell[k][2]:.0f}%") if k in cell else ("-", "-")  # noqa: E731
-        (pm, pr), (rm, rr) = f("pnp"), f("refined")
-        rows.append(f"| {minutes:.0f} | {step} | {pm} | {pr} | {rm} | {rr} |")
+        (pm, pr), (gm, gr), (rm, rr) = f("pnp"), f("guided"), f("refined")
+        rows.append(f"| {minutes:.0f} | {step} | {pm} | {pr} | {gm} | {gr} | {rm} | {rr} |")
         print(rows[-1], flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "learning_curve.md").write_text("\n".join(rows) + "\n")

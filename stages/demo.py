@@ -122,13 +122,16 @@ def run(work: str | Path | None = None, model: str | Path | None = None, oracle:
     else:
         paths = localize.run(localize.LocalizeConfig(refine_iterations=refine_iterations), scene_dir / "scene.ply",
                              queries, scene_dir / "images", model, out)
-        poses, final = paths["poses"], paths.get("refined", paths["poses"])
+        poses, final = paths["poses"], paths.get("refined", paths.get("poses_guided", paths["poses"]))
     before = evaluate.run(evaluate.EvalConfig(), poses, scene_dir / "gt_test.txt", out / "metrics_pnp.json",
                           scene_name="demo room (pnp)")
+    guided = None if oracle or "poses_guided" not in paths else evaluate.run(
+        evaluate.EvalConfig(), paths["poses_guided"], scene_dir / "gt_test.txt", out / "metrics_guided.json",
+        scene_name="demo room (guided pnp)")
     after = evaluate.run(evaluate.EvalConfig(), final, scene_dir / "gt_test.txt", out / "metrics.json",
                          plot=out / "cdf.png", scene_name="demo room")
     info = json.loads((scene_dir / "demo.json").read_text())
-    return {"oracle": oracle, "work": str(work), "run_dir": str(out), "pnp": before, "final": after,
+    return {"oracle": oracle, "work": str(work), "run_dir": str(out), "pnp": before, "guided": guided, "final": after,
             "metrics": str(out / "metrics.json"),
             "plot": str(out / "cdf.png"), "model": None if oracle else str(model),
             "scene": {"gaussians": info["gaussians"], "queries": len(info["queries"])}}

@@ -1,7 +1,14 @@
 """``localize``: prep-gs -> encode-scene -> match -> pnp -> refine in one call, every artifact cached in
 OUT_DIR so that a rerun (or a killed run) continues where it stopped:
 
-  OUT_DIR/scene.h5, scene_feats.h5, matches.h5, poses.h5 (+ poses_pnp.txt), refined.h5, poses.txt
+  OUT_DIR/scene.h5, scene_feats.h5, matches.h5, poses.h5 (+ poses_pnp.txt), matches_guided.h5,
+  poses_guided.h5 (+ poses_guided.txt), refined.h5, poses.txt
+
+``guided`` (the default with a network): the PnP poses are the prior of a second, guided match (:mod:`stages.match`:
+the network's fine level places every point the 3DGS shows at the prior in the cell the prior projects it to), PnP
+is solved again on those matches, and refinement starts from these poses (from the first PnP's where none of its
+iterations is accepted: :mod:`stages.refine`'s fallback). poses_pnp.txt stays the poses of the first PnP, so that
+both can be scored.
 
 With ``shard = (K, N)`` the per-query artifacts get a ``.K-of-N`` suffix; ``merge`` joins the shards.
 With ``oracle_gt`` (ground-truth poses) the matches are made from the ground truth instead of the network
@@ -30,13 +37,14 @@ class LocalizeConfig:
     max_image_pixels: int = DEFAULT_MAX_PIXELS
     fine_readout: str | None = None  # None: the model's
     scene_samples: int | None = None  # subsamples of the scene encoded and matched (None: encode-scene's default)
+    guided: bool = True  # a guided match and PnP around the first PnP poses (network matches only)
 
 
 def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path | None,
         out_dir: str | Path, shard: tuple[int, int] | None = None, overwrite: bool = False,
         progress: Callable[[str, int, int], None] | None = None, viz_dir: str | Path | None = None,
         oracle_gt: dict | None = None) -> dict[str, Path]:
-    from . import pnp, refine
+    from . import match, pnp, refine
     from .gaussians import resolve_scene_path
 
     out = Path(out_dir)
@@ -50,17 +58,26 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
         raise InputError("localize needs --model CKPT (or --oracle-matches with --gt)")
     else:
         p = _network_matches(cfg, src, queries, images, model, out, sfx, shard, overwrite, step("matching"))
-    p["poses"] = pnp.run(pnp.PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes),
-                         p["matches"], out / f"poses{sfx}.h5", out / f"poses_pnp{sfx}.txt", overwrite=overwrite,
-                         progress=step("pnp"), scene=src)
+    pnp_cfg = pnp.PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes)
+    p["poses"] = pnp.run(pnp_cfg, p["matches"], out / f"poses{sfx}.h5", out / f"poses_pnp{sfx}.txt",
+                         overwrite=overwrite, progress=step("pnp"), scene=src)
+    start = p["poses"]
+    if cfg.guided and oracle_gt is None:
+        p["matches_guided"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
+                                        out / f"matches_guided{sfx}.h5", overwrite=overwrite, shard=shard,
+                                        progress=step("guided matching"), prior=p["poses"], prior_scene=src)
+        p["poses_guided"] = start = pnp.run(pnp_cfg, p["matches_guided"], out / f"poses_guided{sfx}.h5",
+                                            out / f"poses_guided{sfx}.txt", overwrite=overwrite,
+                                            progress=step("guided pnp"), scene=src)
     final = out / f"poses{sfx}.txt"
     if cfg.refine_iterations > 0:
         p["refined"] = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations, max_error=cfg.refine_max_error,
-                                                      max_image_pixels=cfg.max_image_pixels), p["poses"], src, images,
+                                                      max_image_pixels=cfg.max_image_pixels), start, src, images,
                                   out / f"refined{sfx}.h5", poses_txt=final, overwrite=overwrite,
-                                  progress=step("refining"), viz_dir=viz_dir)
+                                  progress=step("refining"), viz_dir=viz_dir,
+                                  fallback=None if start == p["poses"] else p["poses"])
     else:
-        pnp.write_poses_txt(p["poses"], final)
+        pnp.write_poses_txt(start, final)
     p["poses_txt"] = final
     return p
 
@@ -76,13 +93,16 @@ def _network_matches(cfg: LocalizeConfig, src: Path, queries: dict, images: str 
                               overwrite=overwrite)}
     enc = encode_scene.EncodeConfig(device=cfg.device, samples=cfg.scene_samples or encode_scene.EncodeConfig.samples)
     p["scene_features"] = encode_scene.run(enc, p["scene"], model, out / "scene_feats.h5", overwrite=overwrite)
-    p["matches"] = match.run(match.MatchConfig(threshold=cfg.threshold, image_width=cfg.image_width,
-                                               image_height=cfg.image_height, device=cfg.device,
-                                               max_image_pixels=cfg.max_image_pixels,
-                                               fine_readout=cfg.fine_readout), p["scene_features"],
-                             queries, images, model, out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard,
-                             progress=progress)
+    p["matches"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
+                             out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard, progress=progress)
     return p
+
+
+def _match_config(cfg: LocalizeConfig):
+    from .match import MatchConfig
+
+    return MatchConfig(threshold=cfg.threshold, image_width=cfg.image_width, image_height=cfg.image_height,
+                       device=cfg.device, max_image_pixels=cfg.max_image_pixels, fine_readout=cfg.fine_readout)
 
 
 def _oracle_matches(src: Path, queries: dict, gt: dict, out: Path, sfx: str, shard, overwrite: bool,

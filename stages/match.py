@@ -7,6 +7,19 @@ variance in original pixels squared: each axis's variance scaled by its own resi
 attribute ``camera`` (``MODEL W H params...``). The network's resize is undone before anything is written.
 A scene encoded as several subsamples (encode_scene) is matched against each; the matches are pooled, sorted by
 score, and their ``point_ids`` index the concatenated rows.
+
+Guided matching (``prior``: a poses.h5 of these queries, ``prior_scene``: the 3DGS): a query with a prior pose is
+matched again around it. The full 3DGS's z-depth is rendered at the prior; each scene point it shows there (the
+visibility test of ``pnp --scene``) is projected into the network image, and its coarse match is the cell it falls
+in, whatever the mutual nearest neighbours say; the fine level then places the point in that cell's window, from the
+image (a prior a cell off is still placed where the image shows the point: the window reaches half of each
+neighbour). ``scores`` is the dual-softmax confidence of the pair. No pixels are rendered or matched but the
+network's (GS-CPR's rendering is ``refine``). A query whose prior failed, or at whose prior the 3DGS shows none of
+the points, is matched as without one; the query's attribute ``guided`` says which. A prior far off is confirmed, not corrected: the points are placed near where it
+projects them, so a gross failure gets many "inliers" at the wrong pose. Measured (EXPERIMENTS.md, "H-GM";
+``localize`` on room111's 19 held-out views): the default recipe's snapshots at 15 and 30 minutes 16 -> 47 % and
+47 -> 84 % within 5 cm/5 deg; the best cell of the 3 x 3 around the projection by confidence instead of the projected
+cell was worse (scripts/guided_probe.py).
 """
 from __future__ import annotations
 
@@ -20,6 +33,7 @@ import numpy as np
 
 from .errors import InputError
 from .images import DEFAULT_MAX_PIXELS
+from .pnp import VISIBILITY_TOL
 
 
 @dataclass(frozen=True)
@@ -30,6 +44,8 @@ class MatchConfig:
     device: str = "auto"
     max_image_pixels: int = DEFAULT_MAX_PIXELS  # larger query images are refused (0: no limit)
     fine_readout: str | None = None     # mean | peak; None: the model's
+    guided: bool = False                # matched around the prior poses (module docstring; set by run's prior)
+    visibility_tol: float = VISIBILITY_TOL  # guided: relative depth tolerance of the visibility test (pnp's)
 
     def __post_init__(self):
         if self.fine_readout not in (None, "mean", "peak"):
@@ -41,6 +57,9 @@ class MatchConfig:
         d.pop("max_image_pixels")  # does not change the result
         if d["fine_readout"] is None:
             d.pop("fine_readout")  # the model's, which the recorded model config holds: artifacts stay as before
+        if not d["guided"]:
+            d.pop("guided")
+            d.pop("visibility_tol")
         return d
 
 
@@ -100,9 +119,13 @@ def resolve_scene_features(scene: str | Path, model: str | Path, cache_dir: Path
 
 def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path,
         output: str | Path, overwrite: bool = False, shard: tuple[int, int] | None = None,
-        progress: Callable[[int, int], None] | None = None, scene_samples: int | None = None) -> Path:
+        progress: Callable[[int, int], None] | None = None, scene_samples: int | None = None,
+        prior: str | Path | None = None, prior_scene: str | Path | None = None) -> Path:
     """Match every query (``{name: pycolmap.Camera}``, images under ``images``) against the scene (a .ply or
-    scene.h5 is encoded first, as ``scene_samples`` subsamples; None: encode-scene's default)."""
+    scene.h5 is encoded first, as ``scene_samples`` subsamples; None: encode-scene's default). With ``prior``
+    (a poses.h5) and ``prior_scene`` (the 3DGS the scene was made from): guided matching (module docstring)."""
+    from dataclasses import replace
+
     import torch
 
     from .artifacts import BatchWriter
@@ -125,12 +148,16 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     if W % 8 or H % 8:
         raise InputError(f"network image size {W}x{H} must be a multiple of 8")
     names = select_shard(list(queries), shard)
+    config = replace(config, guided=prior is not None)
     cfg_json = {**config.to_json(), "model": net.cfg.to_json()}
     inputs = {"scene_features": {"path": str(feats_path.resolve()), "scene_id": sf["scene_id"],
                                  "model_id": sf["model_id"], "encoding": sf["encoding"],
                                  "sample_sizes": sf["sample_sizes"].tolist()},
               "queries": {"count": len(names), "sha256": hashlib.sha256(
                   "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
+    priors, gaussians = {}, None
+    if prior is not None:
+        priors, gaussians = _load_prior(prior, prior_scene, sf["scene_id"], inputs)
     if net.uses_anchor_features and sf["anchor_features"] is None:
         raise InputError("has no anchor_features, which this model's fine level needs; rerun encode-scene", feats_path)
     samples = []  # per subsample: (first row, points, features, PE centre, PE extent, anchor features or None)
@@ -152,11 +179,19 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
             check_size(images / name, w, h, cam)
             x = _to_tensor(rgb, W, H, device)
             parts = []
+            P = priors.get(name)
+            pairs = [None] * len(samples)
+            if P is not None:
+                depth = _prior_depth(gaussians, cam, P)
+                pairs = [guided_pairs(smp[1].cpu().numpy(), cam, P, depth, (W, H), config.visibility_tol, device)
+                         for smp in samples]
+                if not any(len(j) for _, j in pairs):  # the prior shows none of the points: matched as without it
+                    P, pairs = None, [None] * len(samples)
             with torch.no_grad():
                 encoded = net.image_encoder(x)  # once per query, whatever the number of scene samples
-                for first, points, feats, centre, extent, anchor in samples:
+                for (first, points, feats, centre, extent, anchor), pr in zip(samples, pairs):
                     out = net(x, points, feats, centre, extent, threshold=config.threshold, anchor_SA=anchor,
-                              image_features=encoded)
+                              image_features=encoded, pairs=pr)
                     parts.append((out["xy"].cpu().numpy(), out["points3d"].cpu().numpy(), out["mconf"].cpu().numpy(),
                                   out["j"].cpu().numpy() + first, out["var"].cpu().numpy()))
             xy, X, score, ids, var = (np.concatenate(c) for c in zip(*parts))
@@ -168,10 +203,58 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
                 "scores": score[order].astype(np.float32),
                 "point_ids": ids[order].astype(np.int64),
                 "variance": (var[order] @ np.array([sx * sx, sy * sy])).astype(np.float32),
-            }, {"camera": camera_to_text(cam), "image_size": [w, h], "network_size": [W, H]})
+            }, {"camera": camera_to_text(cam), "image_size": [w, h], "network_size": [W, H],
+                **({"guided": P is not None} if config.guided else {})})
             if progress:
                 progress(done, len(todo))
     return output
+
+
+def _load_prior(prior: str | Path, prior_scene: str | Path | None, scene_id: str, inputs: dict):
+    """({name: cam_from_world (3, 4)} of the prior's localized queries, the full 3DGS) for guided matching; the
+    prior and the 3DGS must be of this scene (their scene_id)."""
+    from .artifacts import file_input, id_algorithm, open_h5, scene_digest
+    from .gaussians import load_gaussians, resolve_scene_path
+    from .pnp import read_results
+
+    if prior_scene is None:
+        raise InputError("guided matching (--prior) needs the 3DGS itself (a .ply, .splat or INRIA folder) for its "
+                         "depth renders: give it as --scene or --prior-scene")
+    with open_h5(prior, "poses") as f:
+        if str(f.attrs["scene_id"]) != scene_id:
+            raise InputError(f"is a poses file of another scene (scene_id {str(f.attrs['scene_id'])[:16]}...)",
+                             prior)
+    src = resolve_scene_path(prior_scene)
+    if scene_digest(src, id_algorithm(scene_id)) != scene_id:
+        raise InputError(f"is not the scene these matches are made against (their scene_id is {scene_id[:16]}...)",
+                         src)
+    inputs["prior"] = file_input(prior)
+    inputs["prior_scene"] = file_input(src, scene_id)
+    priors = {n: r["cam_from_world"] for n, r in read_results(prior).items() if r["success"]}
+    return priors, load_gaussians(src)
+
+
+def _prior_depth(gaussians, camera, cam_from_world_34: np.ndarray) -> np.ndarray:
+    from .raster import render
+
+    return render(gaussians, camera, cam_from_world_34).depth_HW
+
+
+def guided_pairs(points_S3: np.ndarray, camera, cam_from_world_34: np.ndarray, depth_HW: np.ndarray,
+                 net_wh: tuple[int, int], rel_tol: float, device="cpu") -> tuple["torch.Tensor", "torch.Tensor"]:
+    """(cells i, points j) of guided matching: every point that ``depth_HW`` (rendered at the prior
+    ``cam_from_world``) shows, and the coarse cell of the network image its projection falls in."""
+    import torch
+
+    from .geometry.cameras import project
+    from .pnp import visible_matches
+
+    j = np.flatnonzero(visible_matches(points_S3, camera, cam_from_world_34, depth_HW, rel_tol))
+    (W, H), wc, hc = net_wh, net_wh[0] // 8, net_wh[1] // 8
+    uv, _ = project(camera, np.asarray(cam_from_world_34, np.float64), np.asarray(points_S3, np.float64)[j])
+    cx = np.clip(np.floor(uv[:, 0] * W / camera.width / 8), 0, wc - 1).astype(np.int64)
+    cy = np.clip(np.floor(uv[:, 1] * H / camera.height / 8), 0, hc - 1).astype(np.int64)
+    return torch.as_tensor(cy * wc + cx, device=device), torch.as_tensor(j, dtype=torch.int64, device=device)
 
 
 def _to_tensor(rgb_HW3: np.ndarray, W: int, H: int, device) -> "torch.Tensor":

@@ -66,14 +66,16 @@ def train(scenes: Sequence[Path], run_dir: Path, mode: str, train_args: Sequence
 
 def localize(scene: Path, model: Path, out: Path, localize_args: Sequence[str],
              log: Callable[[str], None] = print) -> dict:
-    """Localize a scene's queries; -> {'pnp': metrics, 'refined': metrics} against gt_test.txt."""
+    """Localize a scene's queries; -> {'pnp': metrics, 'guided': metrics (unless --no-guided), 'refined':
+    metrics} against gt_test.txt."""
     from .evaluate import EvalConfig, run as evaluate
 
     check_scene(scene)
     _cli(["localize", "--scene", scene / "scene.ply", "--queries", scene / "queries_with_intrinsics.txt",
           "--images", scene / "images", "-m", model, "-o", out, "-q", *localize_args], log)
     res = {}
-    for key, poses in (("pnp", out / "poses_pnp.txt"), ("refined", out / "poses.txt")):
+    for key, poses in (("pnp", out / "poses_pnp.txt"), ("guided", out / "poses_guided.txt"),
+                       ("refined", out / "poses.txt")):
         if poses.is_file():
             res[key] = evaluate(EvalConfig(), poses, scene / "gt_test.txt", out / f"metrics_{key}.json",
                                 queries=scene / "queries_with_intrinsics.txt", scene_name=scene.name)

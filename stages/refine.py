@@ -6,6 +6,14 @@ without them). An iteration whose PnP has fewer than ``min_inliers`` inliers kee
 iteration is recorded per query: ``iter_cam_from_world (I, 3, 4)``, ``iter_num_matches``, ``iter_num_inliers``,
 ``iter_accepted``. Input poses come from poses.h5 (cameras included) or any hloc poses.txt with a query list,
 so the poses of other localizers can be refined too.
+
+A second start (``fallback``, another poses.h5 of the same queries: ``localize`` gives the first PnP's poses when
+refinement starts from the guided ones): a query none of whose iterations is accepted from its pose is refined
+again from the fallback's pose, when it has a different one, and the result of that start is kept if one of its
+iterations is accepted; a query with no pose starts from the fallback's (the query's attribute ``start`` says
+which: "poses" or "fallback"). A gross PnP failure
+sits at the edge of refinement's basin, where the render's SIFT inliers are about ``min_inliers``: on room111 a
+start 2.4 m off refined with 12 inliers and the guided pose 1 degree from it with 11 (EXPERIMENTS.md, "H-GM").
 """
 from __future__ import annotations
 
@@ -144,8 +152,10 @@ def write_viz(viz_dir: Path, name: str, g, rgb_HW3: np.ndarray, camera, pose0_34
 
 def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str | Path, output: str | Path,
         queries: str | Path | None = None, poses_txt: str | Path | None = None, overwrite: bool = False,
-        progress: Callable[[int, int], None] | None = None, viz_dir: str | Path | None = None) -> Path:
-    """Refine every query of ``poses`` (poses.h5, or hloc text with ``queries``) against the full 3DGS."""
+        progress: Callable[[int, int], None] | None = None, viz_dir: str | Path | None = None,
+        fallback: str | Path | None = None) -> Path:
+    """Refine every query of ``poses`` (poses.h5, or hloc text with ``queries``) against the full 3DGS;
+    ``fallback``: a poses.h5 whose poses are a second start (module docstring)."""
     import h5py
 
     from .artifacts import BatchWriter, file_input, id_algorithm, open_h5, read_meta, scene_digest
@@ -182,9 +192,16 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
         cams = {n: camera_to_text(c) for n, c in qcams.items()}
         start = {n: (np.asarray(est[n].matrix()) if n in est else None, "" if n in est else "no input pose")
                  for n in qcams}
+    second = {}
+    if fallback is not None:
+        with open_h5(fallback, "poses", scene_id=scene_id):
+            pass
+        second = {n: r["cam_from_world"] for n, r in read_results(fallback).items() if r["success"]}
     g = load_gaussians(src)
     matcher = get_matcher(config.matcher, config.matcher_weights, sift_contrast=config.sift_contrast)
     inputs = {"poses": file_input(poses), "scene_ply": file_input(src, scene_id)}
+    if fallback is not None:
+        inputs["fallback"] = file_input(fallback)
     if config.matcher_weights:
         inputs["matcher_weights"] = file_input(Path(config.matcher_weights))
     with BatchWriter(output, "poses", config=config.to_json(), inputs=inputs, scene_id=scene_id,
@@ -193,6 +210,9 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
         for done, name in enumerate(todo, 1):
             pose0, reason = start[name]
             attrs = {"camera": cams[name]}
+            begun = "poses"
+            if pose0 is None and second.get(name) is not None:  # no pose to start from: the second start's
+                pose0, begun = second[name], "fallback"
             if pose0 is None:
                 writer.add(name, {"success": np.bool_(False), "num_matches": np.int64(0),
                                   "num_inliers": np.int64(0), "inlier_mask": np.zeros(0, bool)},
@@ -202,6 +222,12 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                 rgb = read_rgb(images / name, config.max_image_pixels)
                 check_size(images / name, rgb.shape[1], rgb.shape[0], cam)
                 out = refine_query(g, rgb, cam, pose0, config, matcher)
+                alt = second.get(name) if begun == "poses" else None
+                if not any(out["record"]["iter_accepted"]) and alt is not None and \
+                        not np.allclose(np.asarray(alt)[:3], np.asarray(pose0, np.float64)[:3]):
+                    out2 = refine_query(g, rgb, cam, alt, config, matcher)
+                    if any(out2["record"]["iter_accepted"]):
+                        out, pose0, begun = out2, alt, "fallback"
                 if viz_dir is not None:
                     write_viz(Path(viz_dir), name, g, rgb, cam, np.asarray(pose0, np.float64)[:3], out,
                               config.background)
@@ -215,7 +241,7 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                       "iter_num_inliers": np.asarray(rec["iter_num_inliers"], np.int64),
                       "iter_accepted": np.asarray(rec["iter_accepted"], bool)}
                 reason = "" if any(rec["iter_accepted"]) else "no iteration improved: the input pose is kept"
-                writer.add(name, ds, {**attrs, "reason": reason})
+                writer.add(name, ds, {**attrs, "reason": reason, **({"start": begun} if second else {})})
             if progress:
                 progress(done, len(todo))
     write_poses_txt(output, Path(poses_txt) if poses_txt else output.with_suffix(".txt"))

@@ -38,8 +38,14 @@ def test_localize_sharded_then_merged(small_room, tiny_model, tmp_path):
         s = json.loads(r.stdout)
         assert len(s["queries"]) == 2  # 4 test views, every second one
     out = tmp_path / "out"
-    for name in ("scene.h5", "scene_feats.h5", "matches.0-of-2.h5", "poses.1-of-2.h5", "refined.0-of-2.h5"):
+    for name in ("scene.h5", "scene_feats.h5", "matches.0-of-2.h5", "poses.1-of-2.h5", "matches_guided.0-of-2.h5",
+                 "poses_guided.1-of-2.h5", "poses_guided.1-of-2.txt", "refined.0-of-2.h5"):
         assert (out / name).exists(), name
+    # the guided match takes the first PnP's poses as its prior, and refinement starts from the guided PnP
+    with h5py.File(out / "matches_guided.0-of-2.h5") as f:
+        assert json.loads(f.attrs["inputs"])["prior"]["path"] == str((out / "poses.0-of-2.h5").resolve())
+    with h5py.File(out / "refined.0-of-2.h5") as f:
+        assert str((out / "poses_guided.0-of-2.h5").resolve()) in f.attrs["inputs"]
     r = runner.invoke(app, ["merge", str(out / "refined.0-of-2.h5"), str(out / "refined.1-of-2.h5"),
                             "-o", str(out / "refined.h5"), "--json", "-q"])
     assert r.exit_code == 0, r.output

@@ -290,3 +290,74 @@ def test_matches_of_another_encoding_are_refused_not_reused(tmp_path, scene, mod
     with h5py.File(out) as f:
         assert json.loads(f.attrs["inputs"])["scene_features"]["encoding"]["samples"] == 2
         assert f["a.png"]["point_ids"][...].max() >= encode_scene.load_features(feats)["sample_sizes"][0]
+
+
+def test_guided_pairs_are_the_cells_of_the_points_the_depth_shows():
+    """Each point a depth render shows at the prior gets the coarse cell its projection falls in; points behind the
+    rendered surface, behind the camera or outside the image get none."""
+    cam = parse_camera("PINHOLE 64 48 50 50 32 24")
+    depth = np.full((48, 64), 2.0, np.float32)  # a wall 2 units in front
+    P = np.hstack([np.eye(3), np.zeros((3, 1))])
+    # camera frame = world frame: pixel u = 50 x / z + 32, v = 50 y / z + 24
+    X = np.array([[0.0, 0.0, 2.0],     # (32, 24): network (16, 12) at 32 x 24 -> cell (2, 1) = 1 * 4 + 2 = 6
+                  [-0.6, -0.4, 2.0],   # (17, 14): network (8.5, 7) -> cell (1, 0) = 1
+                  [0.0, 0.0, 4.0],     # behind the wall
+                  [0.0, 0.0, -2.0],    # behind the camera
+                  [5.0, 0.0, 2.0],     # u = 157: outside the image
+                  [1.2, 0.9, 2.02]])   # (62, 46.5): network (31, 23.25) -> cell (3, 2) = 11; within the tolerance
+    i, j = match.guided_pairs(X, cam, P, depth, (32, 24), 0.05)
+    assert j.tolist() == [0, 1, 5]
+    assert i.tolist() == [6, 1, 11]
+
+
+def test_match_with_a_prior_is_guided_around_it(tmp_path, scene, model_path):
+    """With --prior, each query the prior localized gets one match per point the 3DGS shows at the prior pose,
+    placed near the point's projection (within the fine window's reach of its cell), and says it was guided; a
+    query the prior did not localize, or whose prior shows no point, is matched as without one."""
+    from stages import pnp
+    from stages.artifacts import BatchWriter
+    from stages.geometry.cameras import project
+
+    _, ply, _ = scene
+    cam_text = "PINHOLE 96 64 80 80 48 32"
+    cam = parse_camera(cam_text)
+    img = np.random.default_rng(0).integers(0, 255, (64, 96, 3), np.uint8)
+    qs = {n: cam for n in ("a.png", "b.png", "c.png")}
+    for n in qs:
+        cv2.imwrite(str(tmp_path / n), img)
+    write_queries(tmp_path / "q.txt", qs)
+    plain = match.run(match.MatchConfig(image_width=96, image_height=64), ply, qs, tmp_path, model_path,
+                      tmp_path / "m.h5")
+    with h5py.File(plain) as f:
+        scene_id = str(f.attrs["scene_id"])
+    # a prior: query a at a pose looking at the scene, query b not localized, query c with the scene behind it
+    Pa = np.hstack([np.eye(3), np.array([[0.0], [0.0], [3.0]])])
+    Pc = np.hstack([np.eye(3), np.array([[0.0], [0.0], [-10.0]])])
+    prior = tmp_path / "prior.h5"
+    with BatchWriter(prior, "poses", config={}, inputs={}, scene_id=scene_id, model_id=None) as w:
+        for n, P in (("a.png", Pa), ("b.png", None), ("c.png", Pc)):
+            ok = P is not None
+            r = pnp.PoseResult(ok, "" if ok else "RANSAC found no pose", 0, 0, P, np.zeros(0, bool))
+            ds, attrs = pnp.result_datasets(r)
+            w.add(n, ds, {**attrs, "camera": cam_text})
+    r = runner.invoke(app, ["match", "--scene", str(ply), "--queries", str(tmp_path / "q.txt"), "--images",
+                            str(tmp_path), "--model", str(model_path), "-o", str(tmp_path / "g.h5"), "--image-size",
+                            "96x64", "--prior", str(prior), "-q"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(tmp_path / "g.h5") as f, h5py.File(plain) as f0:
+        assert json.loads(f.attrs["config"])["guided"] is True
+        ga = f["a.png"]
+        assert bool(ga.attrs["guided"])
+        for n in ("b.png", "c.png"):  # no prior, or none of the points in front of it: as without one
+            assert not bool(f[n].attrs["guided"])
+            assert np.array_equal(f[n]["keypoints"][...], f0[n]["keypoints"][...])
+        X, kp = ga["points3D"][...].astype(np.float64), ga["keypoints"][...]
+        assert len(X) > 10 and len(np.unique(ga["point_ids"][...])) == len(X)  # each point once
+        uv, _ = project(cam, Pa, X)
+        # the fine window of a cell spans [8c - 4, 8c + 12) network px (here 1 px = 1 original px)
+        assert np.all(np.abs(kp - uv) <= 12.0)
+        assert not np.array_equal(np.sort(ga["point_ids"][...]), np.sort(f0["a.png"]["point_ids"][...]))
+    r = runner.invoke(app, ["match", "--scene", str(tmp_path / "m_scene_feats.h5"), "--queries",
+                            str(tmp_path / "q.txt"), "--images", str(tmp_path), "--model", str(model_path), "-o",
+                            str(tmp_path / "g2.h5"), "--prior", str(prior)])
+    assert r.exit_code == 2 and "needs the 3DGS itself" in r.stderr

@@ -248,3 +248,46 @@ def test_sift_contrast_keeps_the_faint_keypoints_of_a_plain_wall(small_room, tmp
         assert r.exit_code == 0, r.output
         with h5py.File(tmp_path / "r.h5") as f:
             assert json.loads(f.attrs["config"])["sift_contrast"] == value
+
+
+def test_refine_falls_back_to_the_second_start_where_the_first_refines_nothing(small_room, tmp_path):
+    """A start from which no iteration is accepted (100 m away: the render shows nothing to match) is refined again
+    from the fallback's pose, and a query with no start starts from it; without a fallback the first keeps its pose
+    and says so, the second stays a failure."""
+    from stages import pnp
+    from stages.artifacts import BatchWriter, scene_digest
+    from stages.geometry import camera_to_text, read_queries
+
+    gt = dict(sorted(read_poses(small_room / "gt_test.txt").items())[:2])
+    qs = read_queries(small_room / "queries_with_intrinsics.txt")
+    first, second = sorted(gt)
+    M = np.asarray(gt[first].matrix())
+    far = {first: rigid_from_matrix(np.c_[M[:, :3], M[:, 3] + np.array([0.0, 0.0, -100.0])])}  # second: no pose
+    write_poses(tmp_path / "far.txt", far)
+    near = perturb(gt, 5.0, 2.0)
+    fb = tmp_path / "fallback.h5"
+    with BatchWriter(fb, "poses", config={}, inputs={}, scene_id=scene_digest(small_room / "scene.ply", "blake3"),
+                     model_id=None) as w:
+        for n in gt:
+            r = pnp.PoseResult(True, "", 0, 0, np.asarray(near[n].matrix()), np.zeros(0, bool))
+            ds, attrs = pnp.result_datasets(r)
+            w.add(n, ds, {**attrs, "camera": camera_to_text(qs[n])})
+    cfg = refine.RefineConfig(iterations=2)
+    args = (tmp_path / "far.txt", small_room / "scene.ply", small_room / "images")
+    alone = refine.run(cfg, *args, tmp_path / "alone.h5", queries=small_room / "queries_with_intrinsics.txt")
+    both = refine.run(cfg, *args, tmp_path / "both.h5", queries=small_room / "queries_with_intrinsics.txt", fallback=fb)
+    write_poses(tmp_path / "near.txt", near)
+    direct = refine.run(cfg, tmp_path / "near.txt", *args[1:], tmp_path / "direct.h5",
+                        queries=small_room / "queries_with_intrinsics.txt")
+    e_alone = evaluate.run(evaluate.EvalConfig(), alone, small_room / "gt_test.txt", queries=list(gt))
+    e_both = evaluate.run(evaluate.EvalConfig(), both, small_room / "gt_test.txt", queries=list(gt))
+    assert e_alone["num_localized"] == 1 and e_alone["per_query"][first]["t_cm"] > 9000  # kept 100 m off
+    assert e_both["median_t_cm"] < 5.0 and e_both["median_r_deg"] < 2.0  # refined from the 5 cm / 2 deg start
+    with h5py.File(alone) as fa, h5py.File(both) as f, h5py.File(direct) as fd:
+        assert "no iteration improved" in fa[first].attrs["reason"] and "start" not in fa[first].attrs
+        assert "no initial pose" in fa[second].attrs["reason"]
+        for n in gt:
+            assert f[n].attrs["start"] == "fallback" and f[n].attrs["reason"] == ""
+            assert np.allclose(f[n]["initial_cam_from_world"][...], np.asarray(near[n].matrix()))
+            assert np.allclose(f[n]["cam_from_world"][...], fd[n]["cam_from_world"][...])  # as refined from it
+        assert "fallback" in json.loads(f.attrs["inputs"])

@@ -249,14 +249,25 @@ class GSVisLoc(nn.Module):
 
     def forward(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
                 centre_3: torch.Tensor, extent: float, threshold: float | None = None,
-                anchor_SA: torch.Tensor | None = None, image_features=None) -> dict:
+                anchor_SA: torch.Tensor | None = None, image_features=None,
+                pairs: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
         """Match B images against one encoded scene. Coordinates are network-image pixels (edges at integers);
         matches come sorted by decreasing confidence. ``image_features``: the images' ``image_encoder`` output,
-        when it is already at hand (one query matched against several encodings of a scene)."""
+        when it is already at hand (one query matched against several encodings of a scene). ``pairs``: the
+        cells i (M,) and points j (M,) of the coarse matches, given instead of found as mutual nearest neighbours
+        (guided matching, B = 1: the fine level places each point in the window of the given cell)."""
         if self.uses_anchor_features and anchor_SA is None:
             raise ValueError("this model's fine level needs the scene's anchor features (encode_scene's third output)")
         img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent, image_features)
-        conf, b, i, j, mconf = self.coarse(img, pts, threshold=threshold)
+        if pairs is None:
+            conf, b, i, j, mconf = self.coarse(img, pts, threshold=threshold)
+        else:
+            if img.shape[0] != 1:
+                raise ValueError("given pairs match one image at a time")
+            conf = self.coarse.confidence(img, pts)
+            i, j = pairs
+            b = torch.zeros_like(i)
+            mconf = conf[b, i, j]
         order = torch.argsort(mconf, descending=True, stable=True)
         b, i, j, mconf = b[order], i[order], j[order], mconf[order]
         xy, var = self.locate(fine, pts[b, j], b, i, wc, None if anchor_SA is None else anchor_SA[j])
