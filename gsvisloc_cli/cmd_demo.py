@@ -58,7 +58,7 @@ def demo_cmd(
                   caption_justify="left")
         for c in ("", "localized", "median", "<1cm,1°", "<5cm,5°", "<10cm,5°"):
             t.add_column(c, no_wrap=True)
-        rows = (("before refine", res["pnp"]), ("guided, before refine", res["guided"]), ("after refine", res["final"]))
+        rows = (("before refine", res["pnp"]), ("guided", res["guided"]), ("after refine", res["final"]))
         for label, m in ((label, m) for label, m in rows if m is not None):
             r = m["recall"]
             t.add_row(label, f"{m['num_localized']}/{m['num_queries']}",

@@ -87,10 +87,9 @@ def localize_cmd(
         names = sorted(res)  # this run's queries (this shard's with --shard), failures included
         m = evaluate.run(evaluate.EvalConfig(), final, gt, output / "metrics.json", names, plot=output / "cdf.png")
         summary["metrics"] = {}
-        for key in ("pnp", "guided"):
-            if paths.get("poses" if key == "pnp" else "poses_guided") is not None:
-                m0 = evaluate.run(evaluate.EvalConfig(), paths["poses" if key == "pnp" else "poses_guided"], gt,
-                                  output / f"metrics_{key}.json", names)
+        for key, art in (("pnp", "poses"), ("guided", "poses_guided")):  # before refinement: first and guided PnP
+            if art in paths:
+                m0 = evaluate.run(evaluate.EvalConfig(), paths[art], gt, output / f"metrics_{key}.json", names)
                 summary["metrics"][key] = evaluate._json_safe({k: v for k, v in m0.items() if k != "per_query"})
         summary["metrics"]["final"] = evaluate._json_safe({k: v for k, v in m.items() if k != "per_query"})
         for n, q in summary["queries"].items():

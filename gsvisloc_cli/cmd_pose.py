@@ -119,7 +119,7 @@ def refine_cmd(
                                                            "error, and query | input-pose render | refined render."),
     fallback: Optional[Path] = typer.Option(None, "--fallback", help="A second poses.h5 (e.g. the first PnP's, "
                                             "when POSES are the guided ones): a query none of whose iterations is "
-                                            "accepted is refined again from its pose there."),
+                                            "accepted, or with no pose, is refined from its pose there."),
     max_image_pixels: int = MaxPixelsOpt,
     overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt, debug: bool = DebugOpt,
 ):

@@ -11,9 +11,9 @@ A second start (``fallback``, another poses.h5 of the same queries: ``localize``
 refinement starts from the guided ones): a query none of whose iterations is accepted from its pose is refined
 again from the fallback's pose, when it has a different one, and the result of that start is kept if one of its
 iterations is accepted; a query with no pose starts from the fallback's (the query's attribute ``start`` says
-which: "poses" or "fallback"). A gross PnP failure
-sits at the edge of refinement's basin, where the render's SIFT inliers are about ``min_inliers``: on room111 a
-start 2.4 m off refined with 12 inliers and the guided pose 1 degree from it with 11 (EXPERIMENTS.md, "H-GM").
+which: "poses" or "fallback"). A gross PnP failure sits at the edge of refinement's basin, where the render's SIFT
+inliers are about ``min_inliers``: on room111 a start 2.4 m off refined with 12 inliers and the guided pose 1 degree
+from it with 11 (EXPERIMENTS.md, "H-GM").
 """
 from __future__ import annotations
 
@@ -241,7 +241,7 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                       "iter_num_inliers": np.asarray(rec["iter_num_inliers"], np.int64),
                       "iter_accepted": np.asarray(rec["iter_accepted"], bool)}
                 reason = "" if any(rec["iter_accepted"]) else "no iteration improved: the input pose is kept"
-                writer.add(name, ds, {**attrs, "reason": reason, **({"start": begun} if second else {})})
+                writer.add(name, ds, {**attrs, "reason": reason, **({"start": begun} if fallback is not None else {})})
             if progress:
                 progress(done, len(todo))
     write_poses_txt(output, Path(poses_txt) if poses_txt else output.with_suffix(".txt"))

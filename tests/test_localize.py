@@ -164,8 +164,10 @@ def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_def
     room = shipped_model("demo_room")
     assert not res["oracle"] and res["model"] == str(room) and "single-scene" in res["what"]
     assert res["final"]["num_queries"] == 19 and res["pnp"]["num_queries"] == 19
+    assert res["guided"]["num_queries"] == 19  # the guided match and PnP ran, and were scored apart
     assert res["final"]["recall"]["5cm_5deg"] >= 0.5
     assert "ORACLE" not in r.stderr and "before refine" in r.stderr and "after refine" in r.stderr
+    assert "\n  guided " in r.stderr
     assert Path(res["run_dir"]).name.startswith(f"run_{sha256_file(room)[:12]}_")
     with h5py.File(Path(res["run_dir"]) / "matches.h5") as f:  # the network's matches
         found = []
