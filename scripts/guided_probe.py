@@ -25,20 +25,22 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def guided_pairs(conf_LS, score_LS, vis_j, uv_net, wc: int, hc: int, r: int):
-    """(i, j) for every visible point j: the best cell by ``score_LS`` within r cells of its projection."""
+def best_near(cell_J, j_J, score_LS, wc: int, hc: int, r: int):
+    """(i, j): for each point j, the best cell by ``score_LS`` within r cells of ``cell_J`` (its projected cell,
+    from :func:`stages.match.guided_pairs`; r = 0 keeps that cell)."""
     import torch
 
-    cx = np.clip(np.floor(uv_net[:, 0] / 8).astype(int), 0, wc - 1)
-    cy = np.clip(np.floor(uv_net[:, 1] / 8).astype(int), 0, hc - 1)
+    if r == 0:
+        return cell_J, j_J
+    cell, j = cell_J.numpy(), j_J.numpy()
+    cx, cy = cell % wc, cell // wc
     d = np.arange(-r, r + 1)
     dy, dx = np.meshgrid(d, d, indexing="ij")
     nx, ny = cx[:, None] + dx.reshape(1, -1), cy[:, None] + dy.reshape(1, -1)
     ok = (nx >= 0) & (nx < wc) & (ny >= 0) & (ny < hc)
     cells = np.where(ok, ny * wc + nx, 0)
-    s = score_LS[torch.as_tensor(cells), torch.as_tensor(vis_j)[:, None]].numpy()  # (J, k)
-    s = np.where(ok, s, -np.inf)
-    return cells[np.arange(len(vis_j)), s.argmax(1)], vis_j
+    sc = np.where(ok, score_LS[torch.as_tensor(cells), torch.as_tensor(j)[:, None]].numpy(), -np.inf)
+    return torch.as_tensor(cells[np.arange(len(j)), sc.argmax(1)]), j_J
 
 
 def run() -> None:
@@ -55,14 +57,13 @@ def run() -> None:
 
     from stages.data.scenes import load_scene_data
     from stages.evaluate import pose_errors
-    from stages.geometry.cameras import project
     from stages.gaussians import load_gaussians
     from stages.images import read_rgb
-    from stages.match import _to_tensor
+    from stages.match import _to_tensor, guided_pairs
     from stages.nets.matching import mutual_nearest
     from stages.nets.model import prepare_scene
     from stages.nets.weights import load_model
-    from stages.pnp import PnPConfig, auto_max_error, solve, solve_visible, visible_matches
+    from stages.pnp import VISIBILITY_TOL, PnPConfig, auto_max_error, solve, solve_visible
     from stages.raster import render
     from stages.training.data import load_train_scene
 
@@ -111,11 +112,9 @@ def run() -> None:
                             key = f"{prior_name}+guided_{score_name if r else 'cell'}_r{r}_pass{k + 1}"
                             if P is not None:
                                 depth = render(full, v.camera, P).depth_HW
-                                vis = np.flatnonzero(visible_matches(X, v.camera, P, depth, 0.1))
-                                uv, _ = project(v.camera, np.asarray(P, np.float64), X[vis])
-                                gi, gj = guided_pairs(conf[0], score, vis, uv / [sx, sy], wc, hc, r)
-                                rr = solve(loc(torch.as_tensor(gi), torch.as_tensor(gj)), X[gj], v.camera, pcfg) \
-                                    if len(gj) >= 4 else None
+                                gi, gj = best_near(*guided_pairs(X, v.camera, P, depth, (W, H), VISIBILITY_TOL),
+                                                   score, wc, hc, r)
+                                rr = solve(loc(gi, gj), X[gj.numpy()], v.camera, pcfg) if len(gj) >= 4 else None
                                 P = rr.cam_from_world if rr is not None and rr.success else None
                             add(key, P, v)
                         if prior_name == "pnp" and score_name == "conf":

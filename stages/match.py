@@ -157,6 +157,8 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
                   "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
     priors, gaussians = {}, None
     if prior is not None:
+        from .raster import render
+
         priors, gaussians = _load_prior(prior, prior_scene, sf["scene_id"], inputs)
     if net.uses_anchor_features and sf["anchor_features"] is None:
         raise InputError("has no anchor_features, which this model's fine level needs; rerun encode-scene", feats_path)
@@ -182,9 +184,9 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
             P = priors.get(name)
             pairs = [None] * len(samples)
             if P is not None:
-                depth = _prior_depth(gaussians, cam, P)
-                pairs = [guided_pairs(smp[1].cpu().numpy(), cam, P, depth, (W, H), config.visibility_tol, device)
-                         for smp in samples]
+                depth = render(gaussians, cam, P).depth_HW
+                pairs = [guided_pairs(sf["points"][a:b], cam, P, depth, (W, H), config.visibility_tol, device)
+                         for a, b in zip(ends - sf["sample_sizes"], ends)]
                 if not any(len(j) for _, j in pairs):  # the prior shows none of the points: matched as without it
                     P, pairs = None, [None] * len(samples)
             with torch.no_grad():
@@ -232,12 +234,6 @@ def _load_prior(prior: str | Path, prior_scene: str | Path | None, scene_id: str
     inputs["prior_scene"] = file_input(src, scene_id)
     priors = {n: r["cam_from_world"] for n, r in read_results(prior).items() if r["success"]}
     return priors, load_gaussians(src)
-
-
-def _prior_depth(gaussians, camera, cam_from_world_34: np.ndarray) -> np.ndarray:
-    from .raster import render
-
-    return render(gaussians, camera, cam_from_world_34).depth_HW
 
 
 def guided_pairs(points_S3: np.ndarray, camera, cam_from_world_34: np.ndarray, depth_HW: np.ndarray,
