@@ -8,6 +8,7 @@ import torch
 
 from conftest import TINY
 from stages.data.gt import gt_matches
+from stages.errors import InputError
 from stages.nets.losses import coarse_loss, fine_heatmap_loss, fine_loss
 from stages.train import TrainConfig, Trainer
 
@@ -250,6 +251,16 @@ def test_a_few_steps_lower_the_loss(tiny_synth, tmp_path):
         tr.train_step(0, 0)
     after = tr.train_step(0, 0, update=False)
     assert after["loss_c"] < 0.9 * before["loss_c"]
+
+
+def test_the_fine_weight_scales_the_fine_term_of_the_loss(tiny_synth, tmp_path):
+    steps = [make_trainer(tiny_synth, tmp_path / f"run{w}", colour_jitter=0.0, fine_weight=w)
+             .train_step(0, 0, update=False) for w in (1.0, 3.0)]
+    assert steps[0]["loss_f"] > 0 and steps[1]["loss_f"] == pytest.approx(steps[0]["loss_f"], rel=1e-5)
+    for w, s in zip((1.0, 3.0), steps):
+        assert s["loss"] == pytest.approx(s["loss_c"] + s["loss_n"] + w * s["loss_f"], rel=1e-5)
+    with pytest.raises(InputError, match="fine_weight"):
+        TrainConfig(fine_weight=-1.0)
 
 
 def test_heatmap_fine_loss_trains_and_jittered_windows_are_neighbours(tiny_synth, tmp_path):

@@ -95,6 +95,7 @@ class TrainConfig:
     fine_jitter: float = 0.0     # probability that a fine training window is a neighbour of the point's cell
     fine_jitter_reach: bool = False  # only to a neighbour whose window contains the point (the three on the
     #                                  point's side of its cell centre for the 8-wide centred window)
+    fine_weight: float = 1.0     # the fine loss's weight in the sum with the coarse one (and the dustbin terms)
     negatives: float = 1.0       # weight of the dustbin terms (points not seen, cells showing none; dustbin models)
     schedule: str = "cosine"     # constant | cosine (to final_lr x lr at the end of --minutes, or of the epochs)
     warmup_steps: int = 20       # linear warm-up from lr / warmup_steps
@@ -123,6 +124,8 @@ class TrainConfig:
             raise InputError(f"coarse_target {self.coarse_target!r}: expected exact or soft")
         if self.fine_target not in ("l2", "ce"):
             raise InputError(f"fine_target {self.fine_target!r}: expected l2 or ce")
+        if not self.fine_weight >= 0.0:
+            raise InputError(f"fine_weight {self.fine_weight} must be 0 or more")
         if not 0.0 <= self.fine_jitter <= 1.0:
             raise InputError(f"fine_jitter {self.fine_jitter} must be in [0, 1]")
         if self.schedule not in ("constant", "cosine"):

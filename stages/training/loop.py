@@ -296,7 +296,7 @@ class Trainer:
             lf = fine_heatmap_loss(out["fine_logits"], out["fine_origin"], gxy[fsel], mcfg.window)
         else:
             lf = fine_loss(out["xy"], out["var"], gxy[fsel])
-        loss = lc + ln + lf
+        loss = lc + ln + cfg.fine_weight * lf
         lr = self._set_lr()
         self.opt.zero_grad(set_to_none=True)
         if update and self.world > 1:
