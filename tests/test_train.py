@@ -309,7 +309,6 @@ def test_resume_takes_the_same_next_step(tiny_synth, tmp_path):
     for (k, va), vb in zip(a.model.state_dict().items(), b.model.state_dict().values()):
         torch.testing.assert_close(va, vb, rtol=1e-4, atol=1e-6, msg=k)
     # a run of other settings (e.g. an older default recipe) is refused, naming each setting and its value
-
     with pytest.raises(InputError, match=r"settings: lr 0\.001 \(now 0\.0003\); use another -o"):
         make_trainer(tiny_synth, tmp_path / "a", lr=3e-4).resume()
     with warnings.catch_warnings():
