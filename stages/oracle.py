@@ -49,7 +49,7 @@ def oracle_matches(scene_h5: str | Path, queries: dict, gt: dict, output: str | 
             d = depth[np.floor(uv[idx, 1]).astype(int), np.floor(uv[idx, 0]).astype(int)]
             idx = idx[(d > 0) & (Xc[idx, 2] <= 1.05 * d)]
             idx = rng.choice(idx, min(max_matches, len(idx)), replace=False) if len(idx) else idx
-            kp = uv[idx] + rng.normal(0, noise_px, (len(idx), 2))
+            kp = np.clip(uv[idx] + rng.normal(0, noise_px, (len(idx), 2)), 0, [cam.width, cam.height])  # inside
             n_out = int(outlier_fraction * len(idx))
             kp[:n_out] = rng.uniform([0, 0], [cam.width, cam.height], (n_out, 2))
             w.add(name, {"keypoints": kp.astype(np.float32), "points3D": g.means_N3[idx].astype(np.float32),

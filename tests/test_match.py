@@ -361,3 +361,57 @@ def test_match_with_a_prior_is_guided_around_it(tmp_path, scene, model_path):
                             str(tmp_path / "q.txt"), "--images", str(tmp_path), "--model", str(model_path), "-o",
                             str(tmp_path / "g2.h5"), "--prior", str(prior)])
     assert r.exit_code == 2 and "needs the 3DGS itself" in r.stderr
+
+
+@pytest.mark.parametrize("reach", [1000.0, -1000.0])
+def test_every_written_keypoint_lies_inside_the_image_plain_and_guided(tmp_path, scene, model_path, monkeypatch,
+                                                                        reach):
+    """Issue 48: the fine window of a border cell reaches past the image, and a keypoint came out at y = 483.87 in a
+    640x480 query. With the window's offsets pushed far past every border (each keypoint `reach` px right and below
+    its window, or left and above it), matching -- plain and guided by a prior -- writes every keypoint inside
+    [0, W] x [0, H] of the original image (here on its far or near corner), after the resize is undone."""
+    from stages import pnp
+    from stages.artifacts import BatchWriter
+    from stages.nets import matching
+
+    d, ply, _ = scene
+    cam_text = "PINHOLE 320 240 260 260 160 120"  # the network runs at 160x120
+    cam = parse_camera(cam_text)
+    qs = {"a.png": cam}
+    feats = tmp_path / "m_scene_feats.h5"
+    monkeypatch.setattr(matching, "window_coords", lambda w, device=None: torch.full((w * w, 2), reach, device=device))
+    plain = match.run(match.MatchConfig(threshold=0.0), ply, qs, d / "images", model_path, tmp_path / "m.h5")
+    with h5py.File(plain) as f:
+        scene_id = str(f.attrs["scene_id"])
+    prior = tmp_path / "prior.h5"
+    with BatchWriter(prior, "poses", config={}, inputs={}, scene_id=scene_id, model_id=None) as w:
+        r = pnp.PoseResult(True, "", 0, 0, np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]]), np.zeros(0, bool))
+        ds, attrs = pnp.result_datasets(r)
+        w.add("a.png", ds, {**attrs, "camera": cam_text})
+    guided = match.run(match.MatchConfig(threshold=0.0), feats, qs, d / "images", model_path, tmp_path / "g.h5",
+                       prior=prior, prior_scene=ply)
+    corner = [320.0, 240.0] if reach > 0 else [0.0, 0.0]
+    for path, was_guided in ((plain, False), (guided, True)):
+        with h5py.File(path) as f:
+            g = f["a.png"]
+            assert bool(g.attrs.get("guided", False)) == was_guided
+            kp = g["keypoints"][...]
+            assert len(kp) > 0
+            assert (kp >= 0).all() and (kp[:, 0] <= 320).all() and (kp[:, 1] <= 240).all()
+            assert np.array_equal(kp, np.broadcast_to(np.float32(corner), kp.shape))
+
+
+def test_oracle_keypoints_lie_inside_the_image(tmp_path, scene):
+    """The oracle's pixel noise does not push a keypoint near the border out of the image (issue 48)."""
+    from stages.oracle import oracle_matches
+
+    _, ply, _ = scene
+    sh = prep_gs.run(prep_gs.PrepConfig(), ply, tmp_path / "s.h5")
+    cam = parse_camera("PINHOLE 96 64 80 80 48 32")
+    P = np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]])
+    out = oracle_matches(sh, {"a.png": cam}, {"a.png": P}, tmp_path / "o.h5", noise_px=20.0)
+    with h5py.File(out) as f:
+        kp = f["a.png"]["keypoints"][...]
+    assert len(kp) > 100
+    assert (kp >= 0).all() and (kp[:, 0] <= 96).all() and (kp[:, 1] <= 64).all()
+    assert (kp[:, 0] == 0).any() or (kp[:, 0] == 96).any()  # the noise did reach past a border: clamped there

@@ -349,6 +349,50 @@ def test_peak_read_out_follows_the_stronger_mode_and_training_reads_the_mean():
     with pytest.raises(ValueError, match="fine_readout"):
         ModelConfig(fine_readout="max")
 
+class _OneHotWindow(torch.nn.Module):
+    """Stands in for the fine window's self-attention: match m's window gets channel 0 = 50 at window pixel k[m]
+    only, so that (with the 3D projection on channel 0) its heatmap is all on that pixel, padding included."""
+
+    def __init__(self, k_M: torch.Tensor):
+        super().__init__()
+        self.k = k_M
+
+    def forward(self, q, kv):
+        out = torch.zeros_like(q)
+        out[torch.arange(len(q)), self.k, 0] = 50.0
+        return out
+
+
+@pytest.mark.parametrize("origin,window", [("centre", 8), ("corner", 5)])
+@pytest.mark.parametrize("readout", ["mean", "peak"])
+def test_fine_keypoints_lie_inside_the_image_at_every_border(origin, window, readout):
+    """Issue 48: a border cell's window reaches past the image, and a heatmap on its padding put the keypoint
+    outside (y = 483.87 in a 480-row query). Every cell of a 4 x 3 grid (corners, edges, interior) with its heatmap
+    on each pixel of its window in turn: the keypoint is the pixel's centre clamped into [0, W] x [0, H] (unchanged
+    where it lies inside), and training's heatmap() still reads the unclamped one."""
+    wc, hc, w = 4, 3, window
+    W, H = 8 * wc, 8 * hc
+    cells, k = torch.meshgrid(torch.arange(wc * hc), torch.arange(w * w), indexing="ij")
+    cells, k = cells.reshape(-1), k.reshape(-1)
+    fm = _spike_window_module(origin, w)
+    fm.readout = readout
+    fm.attn = _OneHotWindow(k)
+    args = (torch.zeros(1, 4, H // 2, W // 2), torch.zeros(len(k), 8), torch.zeros_like(k), cells)
+    with torch.no_grad():
+        xy, _ = fm(*args, coarse_w=wc)
+        raw, _, _, origin_M2 = fm.heatmap(*args, coarse_w=wc)
+    torch.testing.assert_close(raw, origin_M2 + window_coords(w)[k], atol=1e-3, rtol=0)  # the pixel's centre
+    cx, cy = cells % wc, cells // wc
+    outside_x, outside_y = (raw[:, 0] < 0) | (raw[:, 0] > W), (raw[:, 1] < 0) | (raw[:, 1] > H)
+    # the windows do reach past the image: on the right and bottom always, on the left and top when centred
+    assert outside_x[cx == wc - 1].any() and outside_y[cy == hc - 1].any()
+    assert (outside_x[cx == 0].any() and outside_y[cy == 0].any()) == (origin == "centre")
+    assert (outside_x & outside_y)[(cx == wc - 1) & (cy == hc - 1)].any()  # the corner: both at once
+    assert not (outside_x | outside_y)[(cx > 0) & (cx < wc - 1) & (cy > 0) & (cy < hc - 1)].any()
+    assert (xy[:, 0] >= 0).all() and (xy[:, 0] <= W).all() and (xy[:, 1] >= 0).all() and (xy[:, 1] <= H).all()
+    torch.testing.assert_close(xy, torch.stack([raw[:, 0].clamp(0, W), raw[:, 1].clamp(0, H)], -1))
+
+
 def test_dustbin_dual_softmax_hand_computed():
     from stages.nets.matching import CoarseMatching
 

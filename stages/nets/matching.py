@@ -135,9 +135,14 @@ class FineMatching(nn.Module):
     def forward(self, fine_BCHW: torch.Tensor, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,
                 i_ids: torch.Tensor, coarse_w: int, anchor_MA: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> expected (M, 2) xy and per-axis variance (M, 2) in network-image pixels."""
+        """-> expected (M, 2) xy, clamped into the image, and per-axis variance (M, 2) in network-image pixels."""
         xy, var, _, _ = self.heatmap(fine_BCHW, pts_feat_MC, b_ids, i_ids, coarse_w, anchor_MA)
-        return xy, var
+        # A border cell's window reaches past the image (zero padding), and heatmap mass there put a point outside
+        # it (issue 48: y = 483.87 in a 480-row query). The point is clamped into the network image [0, W] x [0, H]
+        # (the fine map is W/2 x H/2) here, before match undoes the resize; interior points are unchanged, and
+        # training reads heatmap() unclamped.
+        size = xy.new_tensor([2 * fine_BCHW.shape[-1], 2 * fine_BCHW.shape[-2]])
+        return torch.minimum(xy.clamp(min=0.0), size), var
 
     def heatmap(self, fine_BCHW: torch.Tensor, pts_feat_MC: torch.Tensor, b_ids: torch.Tensor,
                 i_ids: torch.Tensor, coarse_w: int, anchor_MA: torch.Tensor | None = None,
