@@ -1,13 +1,18 @@
 #!/usr/bin/env python3
-"""Accuracy against training minutes: localize a scene's test queries with every snapshot of a training run.
+"""Accuracy against training minutes, on every query set of the scene: localize them with each snapshot of a run.
 
-    gsvisloc train --scenes room1 -o runs/room1 ... --snapshot-minutes 10
+    gsvisloc train --scenes room1 -o runs/room1 --minutes 30 --snapshot-minutes 5
     python3 scripts/learning_curve.py runs/room1 --scene room1 --out runs/room1_curve
 
-Each snapshot (RUN/snapshots/step*.safetensors, and RUN/last.safetensors) goes through `gsvisloc localize`
-(PnP, then GS-CPR refinement) into OUT/step<N>/ (cached: a rerun redoes nothing); the table gives training
-minutes, median cm/° and recall at 5 cm/5° of the first PnP, of the guided PnP (unless --localize-args
-has --no-guided) and after refinement. Writes OUT/learning_curve.{md,json}.
+The query sets are those the scene folder holds (stages.protocols.query_sets): views on another path
+(``queries_other_path.txt`` + ``gt_other_path.txt``, written by ``scripts/user_scene.py`` from ``synth
+--test-views N``), the held-out views of the training path (``queries_with_intrinsics.txt`` + ``gt_test.txt``) and a
+real capture's query photos (``gt_query.txt``, scored in % of the capture's median depth from its ``info.json``).
+Each snapshot (RUN/snapshots/step*.safetensors, and RUN/last.safetensors) goes through ``gsvisloc localize`` (with
+``--localize-args``, default none: the user's defaults) into OUT/step<N>/<set>/ (cached: a rerun redoes nothing).
+The table gives, per snapshot and set, the median translation/rotation error and the recall of the first PnP, the
+guided PnP (unless --no-guided) and after refinement, and how many views refinement leaves far off. Writes
+OUT/learning_curve.{md,json}.
 """
 from __future__ import annotations
 
@@ -34,38 +39,54 @@ def _checkpoints(run: Path, extra: list[Path]) -> list[tuple[float, int, Path]]:
     return sorted(out, key=lambda x: x[1])
 
 
+def _cell(m: dict | None) -> tuple[str, str]:
+    if m is None:
+        return "-", "-"
+    unit = "%" if m["unit"].startswith("%") else " cm"
+    return f"{m['median_t']:.2f}{unit}/{m['median_r_deg']:.2f}°", f"{100 * m['recall']:.0f}% ({100 * m['recall_tight']:.0f}%)"
+
+
 def run():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", type=Path, help="Training run folder.")
-    p.add_argument("--scene", type=Path, required=True, help="Scene folder with scene.ply, images/, "
-                                                             "queries_with_intrinsics.txt, gt_test.txt.")
+    p.add_argument("--scene", type=Path, required=True, help="Scene folder with scene.ply, images/ and query sets.")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--sets", default="", help="Comma-separated query sets to score (default: every one the scene has).")
     p.add_argument("--checkpoint", type=Path, action="append", default=[], help="Further checkpoints to include.")
-    p.add_argument("--localize-args", default="--threshold 0", help="Extra 'gsvisloc localize' flags "
-                                                                    "(default: every mutual nearest neighbour).")
+    p.add_argument("--localize-args", default="", help="Extra 'gsvisloc localize' flags (default: none).")
     a = p.parse_args()
-    from stages.protocols import check_scene, localize
+    from stages.evaluate import _json_safe
+    from stages.protocols import localize, query_sets, set_summary
 
-    check_scene(a.scene)
+    sets = query_sets(a.scene)
+    if a.sets:
+        want = [s.strip() for s in a.sets.split(",") if s.strip()]
+        unknown = sorted(set(want) - {s.name for s in sets})
+        if unknown:
+            raise SystemExit(f"{a.scene}: no query set {', '.join(unknown)} (it has {', '.join(s.name for s in sets)})")
+        sets = [s for s in sets if s.name in want]
     ckpts = _checkpoints(a.run, a.checkpoint)
     if not ckpts:
         raise SystemExit(f"{a.run}: no snapshots or last.safetensors")
-    rows = ["| training minutes | step | PnP cm/° | PnP recall 5 cm/5° | guided cm/° | guided recall 5 cm/5° "
-            "| refined cm/° | refined recall 5 cm/5° |", "|---|---|---|---|---|---|---|---|"]
+    rows = ["Recall: 5 cm/5° (10 cm/10°) on metric scenes, 2.5 %/2.5° (1 %/1°) of the median depth on a capture; "
+            "far: refined views off by more than 1 m (20 % of depth).", "",
+            "| minutes | step | set | PnP | PnP recall | guided | guided recall | refined | refined recall | far |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     table = []
     for minutes, step, ckpt in ckpts:
-        res = localize(a.scene, ckpt, a.out / f"step{step:06d}", A.split(a.localize_args), log=lambda s: None)
-        cell = {k: (m["median_t_cm"], m["median_r_deg"], m["recall"]["5cm_5deg"]) for k, m in res.items()}
-        table.append({"minutes": minutes, "step": step, "checkpoint": str(ckpt),
-                      **{k: {"median_t_cm": v[0], "median_r_deg": v[1], "recall_5cm_5deg": v[2]} for k, v in cell.items()}})
-        f = lambda k: (f"{cell[k][0]:.1f}/{cell[k][1]:.2f}", f"{100 * cell[k][2]:.0f}%") if k in cell else ("-", "-")  # noqa: E731
-        (pm, pr), (gm, gr), (rm, rr) = f("pnp"), f("guided"), f("refined")
-        rows.append(f"| {minutes:.0f} | {step} | {pm} | {pr} | {gm} | {gr} | {rm} | {rr} |")
-        print(rows[-1], flush=True)
+        point = {"minutes": minutes, "step": step, "checkpoint": str(ckpt), "sets": {}}
+        for qs in sets:
+            res = localize(a.scene, ckpt, a.out / f"step{step:06d}" / qs.name, A.split(a.localize_args),
+                           log=lambda s: None, query_set=qs)
+            summ = {k: set_summary(m, qs.depth) for k, m in res.items()}
+            point["sets"][qs.name] = summ
+            (pm, pr), (gm, gr), (rm, rr) = (_cell(summ.get(k)) for k in ("pnp", "guided", "refined"))
+            far = summ["refined"]["far"] if "refined" in summ else "-"
+            rows.append(f"| {minutes:.0f} | {step} | {qs.name} | {pm} | {pr} | {gm} | {gr} | {rm} | {rr} | {far} |")
+            print(rows[-1], flush=True)
+        table.append(point)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "learning_curve.md").write_text("\n".join(rows) + "\n")
-    from stages.evaluate import _json_safe
-
     (a.out / "learning_curve.json").write_text(json.dumps(_json_safe({"points": table}), indent=2) + "\n")
     print("\n".join(rows))
 

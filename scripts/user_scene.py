@@ -8,8 +8,9 @@
 
 ``colmap``: OUT gets ``scene.ply`` and ``images/`` (links to SRC's), ``sparse/0`` (SRC's training model: every
 view) and, for the views ``gsvisloc train`` holds out of such a folder (every 8th by sorted name), the hloc files
-that ``localize`` and ``evaluate`` read: ``queries_with_intrinsics.txt`` and ``gt_test.txt``. No depth maps and no
-``synth.json``: training renders its depth, as on a user's scene.
+that ``localize`` and ``evaluate`` read: ``queries_with_intrinsics.txt`` and ``gt_test.txt``; SRC's test views (its
+other path, ``synth --test-views N``) become ``queries_other_path.txt`` and ``gt_other_path.txt``, kept out of
+``sparse/0``. No depth maps and no ``synth.json``: training renders its depth, as on a user's scene.
 
 ``inria``: what graphdeco-inria's ``train.py -s OUT_source -m OUT --eval`` leaves: ``OUT/point_cloud/
 iteration_{7000,30000}/point_cloud.ply`` (both SRC's scene.ply), ``OUT/cameras.json`` written as its
@@ -58,7 +59,10 @@ def colmap_layout(src: Path, out: Path) -> None:
     write_queries(out / "queries_with_intrinsics.txt", {v.name: v.camera for v in sd.test})
     write_poses(out / "gt_test.txt", {v.name: rigid_from_matrix(v.cam_from_world) for v in sd.test})
     write_poses(out / "truth.txt", {v.name: rigid_from_matrix(v.cam_from_world) for v in sd.train + sd.test})
-    print(f"{out}: {len(sd.train)} training views, {len(sd.test)} held out (every 8th)")
+    other = load_scene_data(src).test  # the synth scene's test path
+    write_queries(out / "queries_other_path.txt", {v.name: v.camera for v in other})
+    write_poses(out / "gt_other_path.txt", {v.name: rigid_from_matrix(v.cam_from_world) for v in other})
+    print(f"{out}: {len(sd.train)} training views, {len(sd.test)} held out (every 8th), {len(other)} on another path")
 
 
 def _flat(name: str) -> str:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -32,6 +33,56 @@ def _cli(args: Sequence[str | Path], log: Callable[[str], None]) -> str:
         tail = (p.stderr.strip().splitlines() or ["(no message)"])[-1]
         raise InputError(f"'gsvisloc {args[0]}' failed with exit code {p.returncode}: {tail}")
     return p.stdout
+
+
+@dataclass(frozen=True)
+class QuerySet:
+    """Queries of a scene scored together: an hloc query list and its ground truth. ``depth`` (scene units), when
+    known, makes the translation thresholds shares of it (a capture in SfM units)."""
+    name: str
+    queries: Path
+    gt: Path
+    depth: float | None = None
+
+
+# (name, query list, ground truth) a scene folder may hold; the real capture's README names its median depth
+SET_FILES = (("other-path", "queries_other_path.txt", "gt_other_path.txt"),
+             ("same-path", "queries_with_intrinsics.txt", "gt_test.txt"),
+             ("query", "queries_with_intrinsics.txt", "gt_query.txt"))
+
+
+def query_sets(scene: Path) -> list[QuerySet]:
+    """The query sets of a scene folder: views on another path (``queries_other_path.txt``, ``gt_other_path.txt``:
+    ``scripts/user_scene.py`` writes them from ``synth --test-views N``), the held-out views of the training path
+    (``queries_with_intrinsics.txt``, ``gt_test.txt``) and a capture's query photos (``gt_query.txt``; with
+    ``info.json``'s ``sfm_median_depth``, scored relative to it)."""
+    depth = None
+    info = scene / "info.json"
+    if info.is_file():
+        depth = json.loads(info.read_text()).get("sfm_median_depth")
+    synth_out = (scene / "synth.json").is_file()  # gsvisloc synth's own folder: its test views are another path
+    out = [QuerySet("other-path" if synth_out and g == "gt_test.txt" else name, scene / q, scene / g, depth)
+           for name, q, g in SET_FILES if (scene / q).is_file() and (scene / g).is_file()]
+    if not out:
+        raise InputError("scene folder has no query set (queries_with_intrinsics.txt with gt_test.txt or gt_query.txt, "
+                         "or queries_other_path.txt with gt_other_path.txt)", scene)
+    return out
+
+
+def set_summary(m: dict, depth: float | None) -> dict:
+    """What a learning curve reports of a query set's metrics: medians, recalls and the views off by much. Metric
+    scenes: cm, recall at 5 cm/5° and 10 cm/10°, views off by more than 1 m. With ``depth``: translation in % of it,
+    recall at 2.5 %/2.5° and 1 %/1°, views off by more than 20 %."""
+    t = np.array([float(q["t_cm"]) for q in m["per_query"].values()], float)
+    r = np.array([float(q["r_deg"]) for q in m["per_query"].values()], float)
+    if depth:
+        t = t / (100.0 * depth) * 100.0  # cm of scene units (units_per_metre 1) -> % of the depth
+        return {"unit": "% of depth", "n": len(t), "median_t": float(np.median(t)), "median_r_deg": float(np.median(r)),
+                "recall": float(np.mean((t < 2.5) & (r < 2.5))), "recall_tight": float(np.mean((t < 1) & (r < 1))),
+                "far": int(np.sum(t > 20)), "thresholds": "2.5 %/2.5°, 1 %/1°, far > 20 %"}
+    return {"unit": "cm", "n": len(t), "median_t": float(np.median(t)), "median_r_deg": float(np.median(r)),
+            "recall": float(np.mean((t < 5) & (r < 5))), "recall_tight": float(np.mean((t < 10) & (r < 10))),
+            "far": int(np.sum(t > 100)), "thresholds": "5 cm/5°, 10 cm/10°, far > 1 m"}
 
 
 def check_scene(scene: Path) -> Path:
@@ -65,20 +116,22 @@ def train(scenes: Sequence[Path], run_dir: Path, mode: str, train_args: Sequence
 
 
 def localize(scene: Path, model: Path, out: Path, localize_args: Sequence[str],
-             log: Callable[[str], None] = print) -> dict:
-    """Localize a scene's queries; -> {'pnp': metrics, 'guided': metrics (unless --no-guided), 'refined':
-    metrics} against gt_test.txt."""
+             log: Callable[[str], None] = print, query_set: QuerySet | None = None) -> dict:
+    """Localize a scene's queries (``query_set``, default queries_with_intrinsics.txt against gt_test.txt); ->
+    {'pnp': metrics, 'guided': metrics (unless --no-guided), 'refined': metrics}."""
     from .evaluate import EvalConfig, run as evaluate
 
-    check_scene(scene)
-    _cli(["localize", "--scene", scene / "scene.ply", "--queries", scene / "queries_with_intrinsics.txt",
+    if query_set is None:
+        check_scene(scene)
+        query_set = QuerySet("same-path", scene / "queries_with_intrinsics.txt", scene / "gt_test.txt")
+    _cli(["localize", "--scene", scene / "scene.ply", "--queries", query_set.queries,
           "--images", scene / "images", "-m", model, "-o", out, "-q", *localize_args], log)
     res = {}
     for key, poses in (("pnp", out / "poses_pnp.txt"), ("guided", out / "poses_guided.txt"),
                        ("refined", out / "poses.txt")):
         if poses.is_file():
-            res[key] = evaluate(EvalConfig(), poses, scene / "gt_test.txt", out / f"metrics_{key}.json",
-                                queries=scene / "queries_with_intrinsics.txt", scene_name=scene.name)
+            res[key] = evaluate(EvalConfig(), poses, query_set.gt, out / f"metrics_{key}.json",
+                                queries=query_set.queries, scene_name=scene.name)
     return res
 
 

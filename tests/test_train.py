@@ -470,7 +470,8 @@ def test_snapshots_and_learning_curve(tiny_synth, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     points = json.loads((tmp_path / "lc" / "learning_curve.json").read_text())["points"]
     assert [p["step"] for p in points] == [1, 2, 3, 4]  # last.safetensors is step 4, counted once
-    assert all("pnp" in p for p in points)
+    assert all(list(p["sets"]) == ["other-path"] for p in points)  # a synth folder's test views: another path
+    assert all(p["sets"]["other-path"]["pnp"]["n"] == 2 for p in points)
 
 
 def test_init_from_starts_at_the_checkpoints_weights(tiny_synth, tmp_path):

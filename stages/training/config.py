@@ -33,9 +33,19 @@ RECIPES = {
 IMAGE_SIZES = {"cpu": {"grid": (256, 192), "adaptive": (320, 240)}}
 
 
-def recipe_image_size(preset: str, point_layout: str) -> tuple[int, int] | None:
-    """The recipe's training (width, height) for a model of ``point_layout``, or None: the model preset's."""
-    return IMAGE_SIZES.get(preset, {}).get(point_layout)
+def recipe_image_size(preset: str, point_layout: str, portrait: bool = False) -> tuple[int, int] | None:
+    """The recipe's training (width, height) for a model of ``point_layout``, or None: the model preset's. The
+    sizes above are landscape (4:3); ``portrait`` (training views taller than wide, as phones shoot) gives the
+    same size transposed, e.g. 192 x 256, so that a portrait capture keeps its orientation (a 9:16 phone frame is
+    squeezed 2.4x in aspect at 256 x 192, 1.3x at 192 x 256)."""
+    size = IMAGE_SIZES.get(preset, {}).get(point_layout)
+    return None if size is None else (min(size), max(size)) if portrait else size
+
+
+def portrait_majority(portrait: int, landscape: int) -> bool:
+    """Whether training views of which ``portrait`` are taller than wide and ``landscape`` wider than tall train
+    portrait: when the portrait ones are more (a tie, or square views only, keeps the recipe's landscape size)."""
+    return portrait > landscape
 
 
 # The cpu recipe's first KPConv stage is frozen when a run fine-tunes (freeze_scene_stage0 None, auto): level with
@@ -49,11 +59,12 @@ def recipe_image_size(preset: str, point_layout: str) -> tuple[int, int] | None:
 # run's trajectory and a resumed old run stay what they were).
 LEGACY = dict(schedule="constant", warmup_steps=0, final_lr=1.0, augment=0.0, coarse_target="exact",
               negatives=0.0, minutes=None, frame_aug=0.0, amp=None, fine_target="l2",
-              fine_jitter=0.0, fine_jitter_reach=False, freeze_scene_stage0=False)
+              fine_jitter=0.0, fine_jitter_reach=False, freeze_scene_stage0=False, novel_ratio=0.0)
 
 # Recipe settings that a resumed run takes from its folder unless told (so that a run begun under an earlier recipe
 # default goes on as it began, instead of being refused as a run of other settings).
-RESUME_KEEPS = ("freeze_scene_stage0", "fine_jitter", "fine_jitter_reach")
+RESUME_KEEPS = ("freeze_scene_stage0", "fine_jitter", "fine_jitter_reach", "novel_ratio", "novel_shift", "novel_turn",
+                "novel_orbit", "novel_zoom")
 
 
 @dataclass(frozen=True)
@@ -79,6 +90,11 @@ class TrainConfig:
     augment: float = 0.0         # probability that a view is zoomed / cropped / rotated (0: never)
     aug_zoom: float = 1.3        # largest zoom (the crop is 1/zoom of the image on each axis)
     aug_rotate: float = 10.0     # largest in-plane rotation, degrees
+    novel_ratio: float = 0.0     # virtual training views rendered off the mapping path, per photo (training/novel.py)
+    novel_shift: float = 0.25    # their largest displacement, as a share of the scene's median depth
+    novel_turn: float = 10.0     # their largest change of yaw, pitch and roll, degrees
+    novel_orbit: float = 40.0    # aimed views: the largest turn of a photo's ray about the surface point it sees
+    novel_zoom: float = 1.2      # their focal length times [1 / zoom, zoom]
     frame_aug: float = 0.0       # probability, per scene and epoch, that the scene and its cameras move to a
     #                              random frame (uniform rotation, scale 2^U(-frame_scale, frame_scale)): a
     #                              scene's world frame is arbitrary, so a cross-scene model must not learn it
@@ -136,6 +152,10 @@ class TrainConfig:
             raise InputError(f"colour_aug {self.colour_aug} must be in [0, 1]")
         if not 0.0 <= self.augment <= 1.0 or self.aug_zoom < 1.0:
             raise InputError("--augment must be in [0, 1] and the zoom at least 1")
+        if not (0.0 <= self.novel_ratio <= 20.0 and self.novel_shift >= 0 and 0 <= self.novel_turn <= 90
+                and 0 <= self.novel_orbit <= 90 and self.novel_zoom >= 1.0):
+            raise InputError("novel_ratio must be in [0, 20], novel_shift >= 0, novel_turn and novel_orbit in [0, 90], "
+                             "novel_zoom >= 1")
         if self.amp not in (None, "bf16"):
             raise InputError(f"amp {self.amp!r}: expected bf16 (or none)")
         if self.minutes is not None and self.minutes < 0:

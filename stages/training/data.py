@@ -41,12 +41,13 @@ def encoder_rows(g, min_opacity: float) -> np.ndarray:
     return np.isfinite(g.means_N3).all(1) & (g.opacities_N >= min_opacity)
 
 
-def load_train_scene(data, min_opacity: float) -> TrainScene:
-    """The scene's Gaussians filtered at the model's opacity threshold (as prep-gs does for inference)."""
+def load_train_scene(data, min_opacity: float, keep_full: bool = False) -> TrainScene:
+    """The scene's Gaussians filtered at the model's opacity threshold (as prep-gs does for inference); all of them
+    too when a view needs its depth rendered, or ``keep_full`` (to render views of its own)."""
     from ..gaussians import load_gaussians
 
     g = load_gaussians(data.ply)
-    need_full = any(v.depth_path is None for v in data.train)
+    need_full = keep_full or any(v.depth_path is None for v in data.train)
     return TrainScene(data, g.subset(encoder_rows(g, min_opacity)), g if need_full else None)
 
 

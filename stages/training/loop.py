@@ -85,12 +85,22 @@ class Trainer:
             mcfg = mcfg.with_(**ablate)
         self.mcfg = mcfg
         self.net_wh = (mcfg.image_width, mcfg.image_height)
-        self.train_scenes = [load_train_scene(load_scene_data(s), mcfg.min_opacity) for s in scenes]
+        self.train_scenes = [load_train_scene(load_scene_data(s), mcfg.min_opacity, cfg.novel_ratio > 0) for s in scenes]
         self.val_scenes = [load_train_scene(load_scene_data(s), mcfg.min_opacity) for s in test_scenes] \
             if cfg.mode == "cross" else self.train_scenes
-        self.steps = [(si, vi) for si, s in enumerate(self.train_scenes) for vi in range(len(s.data.train))]
-        if not self.steps:
+        if not any(s.data.train for s in self.train_scenes):
             raise InputError("the training scenes have no training views")
+        n, secs = prepare_depths(self.run_dir, self.train_scenes)
+        if n:
+            log(f"rendered {n} depth maps for the ground truth in {secs:.1f} s (cached in {self.run_dir / 'cache'})")
+        if cfg.novel_ratio > 0:
+            from .novel import novel_views
+
+            for si, s in enumerate(self.train_scenes):
+                folder = self.run_dir / "cache" / "novel" / f"{si:03d}_{s.data.name}"
+                s.data.train = s.data.train + novel_views(cfg, s, si, folder, lambda v: view_depth(self.run_dir, s, v),
+                                                          log)
+        self.steps = [(si, vi) for si, s in enumerate(self.train_scenes) for vi in range(len(s.data.train))]
         self.rank, self.world = dist_info()
         self._batches: tuple = (None, [])  # (key, batches) of the last epoch asked for
         self.steps_per_epoch = len(self._epoch_batches(0, this_rank=False)) if len(self.train_scenes) > 1 else \
@@ -121,9 +131,6 @@ class Trainer:
         self.best = -1.0
         self.train_seconds = 0.0  # wall time over every run of this folder (preparation and validation included)
         self._tb = None  # TensorBoard writer: None until the first record, False when tensorboard is absent
-        n, secs = prepare_depths(self.run_dir, self.train_scenes)
-        if n:
-            log(f"rendered {n} depth maps for the ground truth in {secs:.1f} s (cached in {self.run_dir / 'cache'})")
         self.prep_seconds = time.monotonic() - t0  # counted into train_seconds when fit starts
 
     # ---------------------------------------------------------------- data
