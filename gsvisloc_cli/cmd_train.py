@@ -34,7 +34,8 @@ def train_cmd(
                                                        "0: not shown to pay within 30 minutes, EXPERIMENTS.md)."),
     image_size: Optional[str] = typer.Option(None, help="Training resolution WxH; the model records it and "
                                     "localize queries at it (default: the recipe's, cpu 256x192 for a room, 320x240 "
-                                    "for an object (the adaptive point layout), paper 480x480)."),
+                                    "for an object (the adaptive point layout), transposed (192x256, 240x320) when "
+                                    "most training views are portrait; paper 480x480)."),
     fine: bool = typer.Option(True, "--fine/--no-fine", help="Train the fine level (the paper skips it for multi/cross; "
                                                              "the untrained fine heads stay in the model)."),
     coarse_only: bool = typer.Option(False, "--coarse-only", help="Ablation: a model without the fine level (no fine "
@@ -127,7 +128,7 @@ def train_cmd(
     train_config(None)  # the training settings' own checks come before any scene is read
     model_config, init_path, init_digest, lines = resolve_model(preset, model_set, arch, init_from, scenes, saved,
                                                                 backbone_weights)
-    size_note = _recipe_size(preset, model_config, train_set, recorded, (w, h))
+    size_note = _recipe_size(preset, model_config, train_set, recorded, (w, h), scenes)
     if size_note is not None:
         w, h, line = size_note
         lines.append(line)
@@ -178,23 +179,32 @@ def train_cmd(
 
 
 def _recipe_size(preset: str, model_config, train_set: dict, recorded: dict | None,
-                 given: tuple) -> tuple | None:
+                 given: tuple, scenes=()) -> tuple | None:
     """The training size of a run not told one (--image-size, --set image_width/image_height): a resumed run keeps
     the one its folder recorded (None in a folder made before the recipe had one: the preset model's, as it then
-    trained); a new one takes the recipe's for its model's point layout (stages/training/config.py: IMAGE_SIZES).
-    -> (width, height, the line to print), or None when the run was told one or the recipe has none."""
+    trained); a new one takes the recipe's for its model's point layout (stages/training/config.py: IMAGE_SIZES),
+    transposed (e.g. 192x256) when most training views of ``scenes`` are portrait (taller than wide; a tie keeps
+    the landscape size). -> (width, height, the line to print), or None when the run was told one or the recipe
+    has none."""
     if given != (None, None) or {"image_width", "image_height"} & set(train_set):
         return None
     if recorded is not None:
         return recorded.get("image_width"), recorded.get("image_height"), None
+    from stages.data.scenes import view_orientations
     from stages.nets.config import preset as model_preset
-    from stages.training.config import recipe_image_size
+    from stages.training.config import portrait_majority, recipe_image_size
 
     layout = (model_config or model_preset(preset)).point_layout
-    size = recipe_image_size(preset, layout)
-    if size is None:
+    if recipe_image_size(preset, layout) is None:
         return None
-    return (*size, f"training at {size[0]}x{size[1]}, the {preset} recipe's size for the {layout} layout "
+    portrait, landscape = view_orientations(scenes)
+    tall = portrait_majority(portrait, landscape)
+    size = recipe_image_size(preset, layout, portrait=tall)
+    why = ""
+    if portrait:
+        why = (f", {'turned portrait' if tall else 'landscape'}: {portrait} of {portrait + landscape} training views "
+               "are portrait (the majority's orientation decides, a tie landscape)")
+    return (*size, f"training at {size[0]}x{size[1]}, the {preset} recipe's size for the {layout} layout{why} "
                    "(--image-size overrides; localize queries the model at it)")
 
 

@@ -56,7 +56,7 @@ def make_timed_trainer(scene: str, gaussians: int | None, reuse: bool, run_dir: 
         if line and (init_path is None or line.startswith("point layout")):
             print(f"({settings}: {line})", file=sys.stderr)
     train_set = dict(settings[0])
-    size = _recipe_size("cpu", mcfg, train_set, None, (None, None))  # the layout's size, as train takes it
+    size = _recipe_size("cpu", mcfg, train_set, None, (None, None), [scene])  # the size train takes
     if size is not None:
         train_set.update(image_width=size[0], image_height=size[1])
     cfg = TrainConfig.for_preset("cpu", minutes=30, init_from=digest, **train_set)

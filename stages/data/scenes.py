@@ -105,3 +105,16 @@ def load_scene_data(spec: str | Path) -> SceneData:
         raise InputError("no synth.json, sparse/0 or transforms.json in the scene folder", root)
     train, test = _split_every_8th(views)
     return SceneData(root.name, root, ply, train, test)
+
+
+def view_orientations(specs) -> tuple[int, int]:
+    """(portrait, landscape): how many training views of the scene folders ``specs`` are taller than wide and how
+    many wider than tall, by their cameras' width and height (square views count as neither). Reads the cameras
+    only, not the images or the 3DGS."""
+    portrait = landscape = 0
+    for spec in specs:
+        for v in load_scene_data(spec).train:
+            w, h = int(v.camera.width), int(v.camera.height)
+            portrait += h > w
+            landscape += w > h
+    return portrait, landscape
