@@ -27,6 +27,10 @@ def localize_cmd(
     visibility_passes: int = typer.Option(2, help="PnP solved again this many times on the matches whose scene "
                                           "point the 3DGS shows at the latest pose (see pnp --scene; 0: PnP on "
                                           "every match)."),
+    retry_samples: int = typer.Option(8, help="A second hypothesis for the views refinement cannot verify: match "
+                                      "them again against the scene encoded as this many subsamples, solve and "
+                                      "refine; kept where refinement accepts it (0: no retry). A view still "
+                                      "unverified keeps its pose and says why."),
     guided: bool = typer.Option(True, "--guided/--no-guided", help="Match again around the PnP poses (the "
                                 "network's fine level places each point the 3DGS shows there in the cell the pose "
                                 "projects it to) and solve PnP again; refinement starts from these poses "
@@ -65,7 +69,7 @@ def localize_cmd(
     cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, image_width=w,
                                   image_height=h, device=device, max_image_pixels=max_image_pixels,
                                   fine_readout=fine_readout, scene_samples=scene_samples,
-                                  visibility_passes=visibility_passes, guided=guided)
+                                  visibility_passes=visibility_passes, guided=guided, retry_samples=retry_samples)
     oracle_gt = None
     if oracle_matches:
         from stages import evaluate
@@ -78,7 +82,8 @@ def localize_cmd(
     final = paths.get("refined", paths["poses"])
     res, first = pnp.read_results(final), pnp.read_results(paths["poses"])
     summary = {"poses_txt": str(paths["poses_txt"]), "artifacts": {k: str(v) for k, v in paths.items()},
-               "queries": {n: {"success": r["success"], "reason": r["reason"], "pnp_inliers": first[n]["num_inliers"],
+               "queries": {n: {"success": r["success"], "reason": r["reason"], "retry": r["retry"],
+                               "pnp_inliers": first[n]["num_inliers"],
                                "refine_inliers": r["num_inliers"] if "refined" in paths else None}
                            for n, r in res.items()}}
     if gt is not None:
@@ -95,13 +100,16 @@ def localize_cmd(
         for n, q in summary["queries"].items():
             q.update(t_cm=m["per_query"][n]["t_cm"], r_deg=m["per_query"][n]["r_deg"])
     if not quiet:
-        t = Table(title=f"localize: {sum(q['success'] for q in summary['queries'].values())}/{len(res)} localized "
-                        f"-> {paths['poses_txt']}", title_justify="left")
+        qs = summary["queries"].values()
+        unverified = sum(q["success"] and bool(q["reason"]) for q in qs)
+        t = Table(title=f"localize: {sum(q['success'] for q in qs)}/{len(res)} localized"
+                        + (f", {unverified} of them unverified (see status)" if unverified else "")
+                        + f" -> {paths['poses_txt']}", title_justify="left")
         for c in ("query", "pnp inliers", "refine inliers", "status") + (("error",) if gt is not None else ()):
             t.add_column(c)
         for n, q in summary["queries"].items():
             row = [n, str(q["pnp_inliers"]), str(q["refine_inliers"] if q["refine_inliers"] is not None else "-"),
-                   "ok" if q["success"] else q["reason"]]
+                   "ok" if q["success"] and not q["reason"] else q["reason"]]
             if gt is not None:
                 row.append(f"{q['t_cm']:.2f} cm / {q['r_deg']:.2f}°")
             t.add_row(*row)

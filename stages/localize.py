@@ -10,6 +10,13 @@ is solved again on those matches, and refinement starts from these poses (from t
 iterations is accepted: :mod:`stages.refine`'s fallback). poses_pnp.txt stays the poses of the first PnP, so that
 both can be scored.
 
+A second hypothesis for the views refinement cannot verify (none of its iterations found ``min_inliers`` SIFT
+inliers against the render at the pose: the pose is wrong, or the view shows too little): with ``retry_samples``,
+those queries are matched again against a scene encoded as that many subsamples (scene_feats_retry.h5,
+matches_retry.h5), solved (poses_retry.h5) and refined (refined_retry.h5); a query whose retry refinement is
+accepted takes that result in refined.h5 (attribute ``retry``). A view still unverified keeps its pose with the
+reason, which ``localize`` prints (EXPERIMENTS.md, "H-RT").
+
 With ``shard = (K, N)`` the per-query artifacts get a ``.K-of-N`` suffix; ``merge`` joins the shards.
 With ``oracle_gt`` (ground-truth poses) the matches are made from the ground truth instead of the network
 (:mod:`stages.oracle`): no model is needed, which checks the rest of the chain, and its resume, for real.
@@ -38,6 +45,7 @@ class LocalizeConfig:
     fine_readout: str | None = None  # None: the model's
     scene_samples: int | None = None  # subsamples of the scene encoded and matched (None: encode-scene's default)
     guided: bool = True  # a guided match and PnP around the first PnP poses (network matches only)
+    retry_samples: int = 8  # scene subsamples of the second hypothesis for unverified views (0: no retry)
 
 
 def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path | None,
@@ -78,8 +86,60 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
                                   fallback=None if start == p["poses"] else p["poses"])
     else:
         pnp.write_poses_txt(start, final)
+    if cfg.refine_iterations > 0 and cfg.retry_samples > 0 and oracle_gt is None:
+        _retry(cfg, p, src, queries, images, model, out, sfx, shard, overwrite, step("retrying"))
     p["poses_txt"] = final
     return p
+
+
+def verified(r: dict) -> bool:
+    """Whether a refined query's pose was confirmed by its render (an accepted refinement iteration)."""
+    return r["success"] and not r["reason"]
+
+
+def _retry(cfg: LocalizeConfig, p: dict, src: Path, queries: dict, images, model, out: Path, sfx: str, shard,
+           overwrite: bool, progress) -> None:
+    """The second hypothesis for unverified queries (module docstring); updates refined.h5 and poses.txt."""
+    from . import encode_scene, match, pnp, refine
+
+    todo = {n: queries[n] for n, r in pnp.read_results(p["refined"]).items()
+            if not verified(r) and not r.get("retry") and n in queries}
+    if not todo:
+        return
+    enc = encode_scene.EncodeConfig(device=cfg.device, samples=cfg.retry_samples)
+    feats = encode_scene.run(enc, p["scene"], model, out / "scene_feats_retry.h5", overwrite=overwrite)
+    m = match.run(_match_config(cfg), feats, todo, images, model, out / f"matches_retry{sfx}.h5",
+                  overwrite=overwrite, progress=progress)
+    pnp_cfg = pnp.PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes)
+    poses = pnp.run(pnp_cfg, m, out / f"poses_retry{sfx}.h5", out / f"poses_retry{sfx}.txt", overwrite=overwrite,
+                    scene=src)
+    ref = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations, max_error=cfg.refine_max_error,
+                                         max_image_pixels=cfg.max_image_pixels), poses, src, images,
+                     out / f"refined_retry{sfx}.h5", poses_txt=out / f"refined_retry{sfx}.txt", overwrite=overwrite)
+    better = [n for n, r in pnp.read_results(ref).items() if verified(r)]
+    p.update(scene_features_retry=feats, matches_retry=m, poses_retry=poses, refined_retry=ref)
+    if better:
+        replace_queries(p["refined"], ref, better, {"retry": f"scene samples {cfg.retry_samples}"})
+    pnp.write_poses_txt(p["refined"], out / f"poses{sfx}.txt")
+
+
+def replace_queries(target: Path, source: Path, names: list[str], attrs: dict) -> None:
+    """Replace the groups ``names`` of the HDF5 ``target`` by ``source``'s (same format), with ``attrs`` added;
+    atomic."""
+    import shutil
+
+    import h5py
+
+    from .artifacts import atomic_path
+
+    with atomic_path(Path(target)) as tmp:
+        shutil.copyfile(target, tmp)
+        with h5py.File(tmp, "a") as dst, h5py.File(source, "r") as srcf:
+            for n in names:
+                if n in dst:
+                    del dst[n]
+                srcf.copy(srcf[n], dst, name=n)
+                dst[n].attrs.update(attrs)
 
 
 def _network_matches(cfg: LocalizeConfig, src: Path, queries: dict, images: str | Path, model: str | Path,

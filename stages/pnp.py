@@ -244,6 +244,7 @@ def read_results(path: str | Path) -> dict[str, dict]:
         for name in query_names(f):
             g = query_datasets(f, name, "poses", path)
             out[name] = {"success": bool(g["success"][()]), "reason": str(g.attrs.get("reason", "")),
+                         "retry": str(g.attrs.get("retry", "")),
                          "camera": str(g.attrs.get("camera", "")),
                          "num_matches": int(g["num_matches"][()]), "num_inliers": int(g["num_inliers"][()]),
                          "cam_from_world": g["cam_from_world"][...] if "cam_from_world" in g else None}
@@ -251,13 +252,16 @@ def read_results(path: str | Path) -> dict[str, dict]:
 
 
 def write_poses_txt(poses_h5: Path, txt: Path) -> Path:
-    """hloc ``name qw qx qy qz tx ty tz`` for localized queries; failures as ``# name: reason`` comments."""
+    """hloc ``name qw qx qy qz tx ty tz`` for localized queries; failures as ``# name: reason`` comments, and a pose
+    that comes with a reason (refinement could not verify it) after a ``# name: reason`` comment."""
     from .artifacts import atomic_path
     from .geometry import format_pose, rigid_from_matrix
 
     lines = []
     for name, r in read_results(poses_h5).items():
         if r["success"]:
+            if r["reason"]:
+                lines.append(f"# {name}: {r['reason']}\n")
             lines.append(f"{name} {format_pose(rigid_from_matrix(r['cam_from_world']))}\n")
         else:
             lines.append(f"# {name}: not localized ({r['reason']})\n")

@@ -240,7 +240,10 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                       "iter_num_matches": np.asarray(rec["iter_num_matches"], np.int64),
                       "iter_num_inliers": np.asarray(rec["iter_num_inliers"], np.int64),
                       "iter_accepted": np.asarray(rec["iter_accepted"], bool)}
-                reason = "" if any(rec["iter_accepted"]) else "no iteration improved: the input pose is kept"
+                reason = "" if any(rec["iter_accepted"]) else (
+                    f"unverified: no iteration improved (the render at the pose gave at most "
+                    f"{max(rec['iter_num_inliers'], default=0)} SIFT inliers, {config.min_inliers} needed); the input "
+                    "pose is kept")
                 writer.add(name, ds, {**attrs, "reason": reason, **({"start": begun} if fallback is not None else {})})
             if progress:
                 progress(done, len(todo))

@@ -250,3 +250,56 @@ def test_heldout_loss_is_chance_for_a_model_that_scores_every_pair_alike(tiny_sy
     assert 10 < np.exp(n_points) < 400  # about the model's 300 points
     assert abs(flat_r["coarse_loss"] - flat_r["chance"]) < 1e-3
     assert abs(rand_r["coarse_loss"] - rand_r["chance"]) > 1e-2 and 0 <= rand_r["top1"] <= rand_r["top1_within1"] <= 1
+
+
+def test_unverified_views_get_a_second_hypothesis_and_say_why(small_room, tiny_model, tmp_path):
+    """Random weights give poses that refinement cannot verify: those queries, and only those, are matched again
+    against the scene encoded as --retry-samples subsamples, solved and refined; the ones still unverified keep their
+    pose with the reason, in the table, the JSON summary and as a comment in poses.txt. --retry-samples 0: no retry."""
+    from stages.pnp import read_results
+
+    q = small_room / "queries_with_intrinsics.txt"
+    args = ["localize", "--scene", str(small_room / "scene.ply"), "--queries", str(q), "--images",
+            str(small_room / "images"), "--model", str(tiny_model), "--refine-iterations", "1", "--scene-samples", "1"]
+    r = runner.invoke(app, args + ["-o", str(tmp_path / "out"), "--retry-samples", "2", "--json"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "out"
+    first = read_results(out / "poses_guided.h5")
+    refined = read_results(out / "refined.h5")
+    retried = read_results(out / "refined_retry.h5")
+    unverified = {n for n, x in refined.items() if x["reason"]}  # no pose, or one refinement could not verify
+    assert unverified and set(retried) <= set(first)
+    assert set(retried) == unverified | {n for n, x in refined.items() if x["retry"]}
+    with h5py.File(out / "scene_feats_retry.h5") as f:
+        assert len(f.attrs["sample_sizes"]) == 2
+    s = json.loads(r.stdout)
+    text = (out / "poses.txt").read_text()
+    for n in unverified:
+        assert s["queries"][n]["reason"].startswith("unverified: no iteration improved" if refined[n]["success"]
+                                                    else "no initial pose")
+        assert f"# {n}: " in text
+    assert len(read_poses(out / "poses.txt")) == sum(x["success"] for x in refined.values())  # poses kept
+    r = runner.invoke(app, args + ["-o", str(tmp_path / "table")])
+    assert r.exit_code == 0 and all(refined[n]["reason"][:20] in r.stderr.replace("\n", "") for n in unverified)
+    r = runner.invoke(app, args + ["-o", str(tmp_path / "none"), "--retry-samples", "0", "-q"])
+    assert r.exit_code == 0 and not (tmp_path / "none" / "matches_retry.h5").exists()
+
+
+def test_replace_queries_swaps_groups_and_marks_them(small_room, tiny_model, tmp_path):
+    """The retry's result replaces a query's group in refined.h5 (nested names too), with the retry attribute."""
+    from stages.pnp import read_results, write_poses_txt
+
+    out = tmp_path / "out"
+    q = small_room / "queries_with_intrinsics.txt"
+    r = runner.invoke(app, ["localize", "--scene", str(small_room / "scene.ply"), "--queries", str(q), "--images",
+                            str(small_room / "images"), "--model", str(tiny_model), "--refine-iterations", "1",
+                            "--scene-samples", "1", "--retry-samples", "0", "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    a, b = out / "refined.h5", out / "poses.h5"  # two poses files of the same queries
+    names = sorted(read_results(a))
+    localize.replace_queries(a, b, names[:1], {"retry": "scene samples 2"})
+    ra, rb = read_results(a), read_results(b)
+    assert ra[names[0]]["retry"] == "scene samples 2" and ra[names[0]]["num_inliers"] == rb[names[0]]["num_inliers"]
+    assert all(ra[n]["retry"] == "" for n in names[1:]) and sorted(ra) == names
+    write_poses_txt(a, tmp_path / "p.txt")
+    assert (tmp_path / "p.txt").read_text().count("\n") >= len(names)
