@@ -11,7 +11,8 @@ real capture's query photos (``gt_query.txt``, scored in % of the capture's medi
 Each snapshot (RUN/snapshots/step*.safetensors, and RUN/last.safetensors) goes through ``gsvisloc localize`` (with
 ``--localize-args``, default none: the user's defaults) into OUT/step<N>/<set>/ (cached: a rerun redoes nothing).
 The table gives, per snapshot and set, the median translation/rotation error and the recall of the first PnP, the
-guided PnP (unless --no-guided) and after refinement, and how many views refinement leaves far off. Writes
+guided PnP (unless --no-guided) and after refinement, and how many views refinement leaves far off (and of those,
+how many came without a reason: not localized, or unverified). Writes
 OUT/learning_curve.{md,json}.
 """
 from __future__ import annotations
@@ -56,6 +57,7 @@ def run():
     p.add_argument("--localize-args", default="", help="Extra 'gsvisloc localize' flags (default: none).")
     a = p.parse_args()
     from stages.evaluate import _json_safe
+    from stages.pnp import read_results
     from stages.protocols import localize, query_sets, set_summary
 
     sets = query_sets(a.scene)
@@ -69,7 +71,7 @@ def run():
     if not ckpts:
         raise SystemExit(f"{a.run}: no snapshots or last.safetensors")
     rows = ["Recall: 5 cm/5° (10 cm/10°) on metric scenes, 2.5 %/2.5° (1 %/1°) of the median depth on a capture; "
-            "far: refined views off by more than 1 m (20 % of depth).", "",
+            "far: refined views off by more than 1 m (20 % of depth), in brackets those with no reason given.", "",
             "| minutes | step | set | PnP | PnP recall | guided | guided recall | refined | refined recall | far |",
             "|---|---|---|---|---|---|---|---|---|---|"]
     table = []
@@ -78,10 +80,13 @@ def run():
         for qs in sets:
             res = localize(a.scene, ckpt, a.out / f"step{step:06d}" / qs.name, A.split(a.localize_args),
                            log=lambda s: None, query_set=qs)
-            summ = {k: set_summary(m, qs.depth) for k, m in res.items()}
+            out = a.out / f"step{step:06d}" / qs.name
+            reasons = {n: r["reason"] for n, r in read_results(out / "refined.h5").items()} \
+                if (out / "refined.h5").is_file() else None
+            summ = {k: set_summary(m, qs.depth, reasons if k == "refined" else None) for k, m in res.items()}
             point["sets"][qs.name] = summ
             (pm, pr), (gm, gr), (rm, rr) = (_cell(summ.get(k)) for k in ("pnp", "guided", "refined"))
-            far = summ["refined"]["far"] if "refined" in summ else "-"
+            far = f"{summ['refined']['far']} ({summ['refined']['far_silent']})" if "refined" in summ else "-"
             rows.append(f"| {minutes:.0f} | {step} | {qs.name} | {pm} | {pr} | {gm} | {gr} | {rm} | {rr} | {far} |")
             print(rows[-1], flush=True)
         table.append(point)

@@ -69,20 +69,23 @@ def query_sets(scene: Path) -> list[QuerySet]:
     return out
 
 
-def set_summary(m: dict, depth: float | None) -> dict:
-    """What a learning curve reports of a query set's metrics: medians, recalls and the views off by much. Metric
-    scenes: cm, recall at 5 cm/5° and 10 cm/10°, views off by more than 1 m. With ``depth``: translation in % of it,
-    recall at 2.5 %/2.5° and 1 %/1°, views off by more than 20 %."""
-    t = np.array([float(q["t_cm"]) for q in m["per_query"].values()], float)
-    r = np.array([float(q["r_deg"]) for q in m["per_query"].values()], float)
+def set_summary(m: dict, depth: float | None, reasons: dict[str, str] | None = None) -> dict:
+    """What a learning curve reports of a query set's metrics: medians, recalls and the views off by much ("far"),
+    and of those how many came with no reason (``reasons``: a query's failure or unverified note, "" for none).
+    Metric scenes: cm, recall at 5 cm/5° and 10 cm/10°, far beyond 1 m. With ``depth``: translation in % of it,
+    recall at 2.5 %/2.5° and 1 %/1°, far beyond 20 %."""
+    names = list(m["per_query"])
+    t = np.array([float(m["per_query"][n]["t_cm"]) for n in names], float)
+    r = np.array([float(m["per_query"][n]["r_deg"]) for n in names], float)
     if depth:
-        t = t / (100.0 * depth) * 100.0  # cm of scene units (units_per_metre 1) -> % of the depth
-        return {"unit": "% of depth", "n": len(t), "median_t": float(np.median(t)), "median_r_deg": float(np.median(r)),
-                "recall": float(np.mean((t < 2.5) & (r < 2.5))), "recall_tight": float(np.mean((t < 1) & (r < 1))),
-                "far": int(np.sum(t > 20)), "thresholds": "2.5 %/2.5°, 1 %/1°, far > 20 %"}
-    return {"unit": "cm", "n": len(t), "median_t": float(np.median(t)), "median_r_deg": float(np.median(r)),
-            "recall": float(np.mean((t < 5) & (r < 5))), "recall_tight": float(np.mean((t < 10) & (r < 10))),
-            "far": int(np.sum(t > 100)), "thresholds": "5 cm/5°, 10 cm/10°, far > 1 m"}
+        t = t / depth  # cm of scene units (units_per_metre 1) -> % of the depth
+    loose, tight, far = (2.5, 1.0, 20.0) if depth else (5.0, 10.0, 100.0)
+    off = t > far
+    silent = sum(1 for n, o in zip(names, off) if o and reasons is not None and not reasons.get(n, ""))
+    return {"unit": "% of depth" if depth else "cm", "n": len(t), "median_t": float(np.median(t)),
+            "median_r_deg": float(np.median(r)), "recall": float(np.mean((t < loose) & (r < loose))),
+            "recall_tight": float(np.mean((t < tight) & (r < tight))), "far": int(off.sum()), "far_silent": silent,
+            "thresholds": "2.5 %/2.5°, 1 %/1°, far > 20 %" if depth else "5 cm/5°, 10 cm/10°, far > 1 m"}
 
 
 def check_scene(scene: Path) -> Path:

@@ -341,3 +341,20 @@ def test_pnp_run_with_the_scene_records_the_check_and_refuses_another_scene(smal
     r = runner.invoke(app, ["pnp", str(other), "-o", str(tmp_path / "o.h5"), "--scene", str(ply), "-q"])
     assert r.exit_code != 0 and "not the scene these matches were made against" in r.output
     assert not (tmp_path / "o.h5").exists()
+
+
+def test_query_set_summary_metric_and_relative_to_depth_hand_computed():
+    """The learning curve's cells: recall at 5 cm/5° (10 cm/10°) and views beyond 1 m on a metric scene; in % of the
+    median depth at 2.5 %/2.5° (1 %/1°) and beyond 20 % on a capture; far views without a reason counted apart."""
+    from stages.protocols import set_summary
+
+    per = {"a": (1.0, 0.5), "b": (8.0, 1.0), "c": (150.0, 3.0), "d": (float("inf"), float("inf")), "e": (4.0, 6.0)}
+    m = {"per_query": {n: {"t_cm": t, "r_deg": r} for n, (t, r) in per.items()}}
+    s = set_summary(m, None, {"c": "", "d": "no initial pose"})
+    assert s["unit"] == "cm" and s["median_t"] == 8.0 and s["median_r_deg"] == 3.0
+    assert s["recall"] == 1 / 5 and s["recall_tight"] == 3 / 5  # a; a, b, e
+    assert s["far"] == 2 and s["far_silent"] == 1  # c (no reason) and d
+    # a capture in SfM units with median depth 2: t_cm / 2 is % of the depth (1 unit = 100 "cm" = 50 %)
+    r = set_summary(m, 2.0)
+    assert r["median_t"] == 4.0 and r["recall"] == 1 / 5 and r["recall_tight"] == 1 / 5  # a: 0.5 %, 0.5°
+    assert r["far"] == 2 and r["far_silent"] == 0  # c: 75 %, d; no reasons given
