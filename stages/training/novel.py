@@ -101,9 +101,9 @@ def scene_depth(depths: list[np.ndarray]) -> float:
 
 
 def settings(cfg) -> dict:
+    """What decides a scene's virtual views (a cache made under other settings is made again)."""
     return {"ratio": cfg.novel_ratio, "shift": cfg.novel_shift, "turn": cfg.novel_turn, "orbit": cfg.novel_orbit,
-            "zoom": cfg.novel_zoom,
-            "seed": cfg.seed, "min_cover": MIN_COVER, "min_near": MIN_NEAR}
+            "zoom": cfg.novel_zoom, "seed": cfg.seed, "min_cover": MIN_COVER, "min_near": MIN_NEAR}
 
 
 def count(cfg, n_photos: int) -> int:
@@ -136,7 +136,7 @@ def novel_views(cfg, s, si: int, folder: Path, depth_of, log=lambda m: None) -> 
     while len(out) < n and tried < TRIES * n:
         tried += 1
         base = photos[int(rng.integers(len(photos)))]
-        kind, aimed = ("aimed", None) if rng.uniform() < 0.5 else ("moved", None)
+        kind, aimed = "aimed" if rng.uniform() < 0.5 else "moved", None
         if kind == "aimed":
             K, _ = pinhole_intrinsics(base.camera)
             aimed = aim_pose(base.cam_from_world, K, depth_of(base), rng, cfg.novel_orbit, cfg.novel_turn)
