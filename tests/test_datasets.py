@@ -299,8 +299,9 @@ def test_protocols_end_to_end(mini_layouts, tmp_path):
     assert "Single-scene" in p.stdout
     _check_table(tmp_path / "t1", "single_scene", ["stairs"])
     n_queries = len((sv / "queries_with_intrinsics.txt").read_text().splitlines())
-    poses = (tmp_path / "t1" / "stairs" / "localize" / "stairs" / "poses.txt").read_text().splitlines()
-    assert len(poses) <= n_queries
+    lines = (tmp_path / "t1" / "stairs" / "localize" / "stairs" / "poses.txt").read_text().splitlines()
+    poses = [x for x in lines if not x.startswith("#")]  # a failed or unverified query also has a '#' line
+    assert len(poses) <= n_queries and len({x.split()[0] for x in poses}) == len(poses)
     # rerunning skips finished training and reuses localize's outputs
     p = _protocol("protocol_single.py", tmp_path / "t1", "--scenes", sv)
     assert "gsvisloc train" not in p.stdout
