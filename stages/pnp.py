@@ -252,16 +252,14 @@ def read_results(path: str | Path) -> dict[str, dict]:
 
 
 def write_poses_txt(poses_h5: Path, txt: Path) -> Path:
-    """hloc ``name qw qx qy qz tx ty tz`` for localized queries; failures as ``# name: reason`` comments, and a pose
-    that comes with a reason (refinement could not verify it) after a ``# name: reason`` comment."""
+    """hloc ``name qw qx qy qz tx ty tz`` for localized queries; failures as ``# name: reason`` comments (one line a
+    query; an unverified pose's reason is in the .h5, the table and the JSON summary)."""
     from .artifacts import atomic_path
     from .geometry import format_pose, rigid_from_matrix
 
     lines = []
     for name, r in read_results(poses_h5).items():
         if r["success"]:
-            if r["reason"]:
-                lines.append(f"# {name}: {r['reason']}\n")
             lines.append(f"{name} {format_pose(rigid_from_matrix(r['cam_from_world']))}\n")
         else:
             lines.append(f"# {name}: not localized ({r['reason']})\n")

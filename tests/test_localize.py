@@ -255,7 +255,7 @@ def test_heldout_loss_is_chance_for_a_model_that_scores_every_pair_alike(tiny_sy
 def test_unverified_views_get_a_second_hypothesis_and_say_why(small_room, tiny_model, tmp_path):
     """Random weights give poses that refinement cannot verify: those queries, and only those, are matched again
     against the scene encoded as --retry-samples subsamples, solved and refined; the ones still unverified keep their
-    pose with the reason, in the table, the JSON summary and as a comment in poses.txt. --retry-samples 0: no retry."""
+    pose with the reason, in the table and the JSON summary. --retry-samples 0: no retry."""
     from stages.pnp import read_results
 
     q = small_room / "queries_with_intrinsics.txt"
@@ -273,11 +273,9 @@ def test_unverified_views_get_a_second_hypothesis_and_say_why(small_room, tiny_m
     with h5py.File(out / "scene_feats_retry.h5") as f:
         assert len(f.attrs["sample_sizes"]) == 2
     s = json.loads(r.stdout)
-    text = (out / "poses.txt").read_text()
     for n in unverified:
         assert s["queries"][n]["reason"].startswith("unverified: no iteration improved" if refined[n]["success"]
                                                     else "no initial pose")
-        assert f"# {n}: " in text
     assert len(read_poses(out / "poses.txt")) == sum(x["success"] for x in refined.values())  # poses kept
     r = runner.invoke(app, args + ["-o", str(tmp_path / "table")])
     assert r.exit_code == 0 and all(refined[n]["reason"][:20] in r.stderr.replace("\n", "") for n in unverified)
