@@ -87,7 +87,7 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
     else:
         pnp.write_poses_txt(start, final)
     if cfg.refine_iterations > 0 and cfg.retry_samples > 0 and oracle_gt is None:
-        _retry(cfg, p, src, queries, images, model, out, sfx, shard, overwrite, step("retrying"))
+        _retry(cfg, p, src, queries, images, model, out, sfx, overwrite, step("retrying"))
     p["poses_txt"] = final
     return p
 
@@ -97,13 +97,13 @@ def verified(r: dict) -> bool:
     return r["success"] and not r["reason"]
 
 
-def _retry(cfg: LocalizeConfig, p: dict, src: Path, queries: dict, images, model, out: Path, sfx: str, shard,
+def _retry(cfg: LocalizeConfig, p: dict, src: Path, queries: dict, images, model, out: Path, sfx: str,
            overwrite: bool, progress) -> None:
     """The second hypothesis for unverified queries (module docstring); updates refined.h5 and poses.txt."""
     from . import encode_scene, match, pnp, refine
 
     todo = {n: queries[n] for n, r in pnp.read_results(p["refined"]).items()
-            if not verified(r) and not r.get("retry") and n in queries}
+            if not verified(r) and not r["retry"]}
     if not todo:
         return
     enc = encode_scene.EncodeConfig(device=cfg.device, samples=cfg.retry_samples)
