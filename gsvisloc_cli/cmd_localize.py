@@ -101,7 +101,7 @@ def localize_cmd(
             q.update(t_cm=m["per_query"][n]["t_cm"], r_deg=m["per_query"][n]["r_deg"])
     if not quiet:
         qs = summary["queries"].values()
-        unverified = sum(q["success"] and bool(q["reason"]) for q in qs)
+        unverified = sum(q["success"] and not localize.verified(q) for q in qs)
         t = Table(title=f"localize: {sum(q['success'] for q in qs)}/{len(res)} localized"
                         + (f", {unverified} of them unverified (see status)" if unverified else "")
                         + f" -> {paths['poses_txt']}", title_justify="left")
@@ -109,7 +109,7 @@ def localize_cmd(
             t.add_column(c)
         for n, q in summary["queries"].items():
             row = [n, str(q["pnp_inliers"]), str(q["refine_inliers"] if q["refine_inliers"] is not None else "-"),
-                   "ok" if q["success"] and not q["reason"] else q["reason"]]
+                   "ok" if localize.verified(q) else q["reason"]]
             if gt is not None:
                 row.append(f"{q['t_cm']:.2f} cm / {q['r_deg']:.2f}°")
             t.add_row(*row)

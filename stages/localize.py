@@ -66,7 +66,7 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
         raise InputError("localize needs --model CKPT (or --oracle-matches with --gt)")
     else:
         p = _network_matches(cfg, src, queries, images, model, out, sfx, shard, overwrite, step("matching"))
-    pnp_cfg = pnp.PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes)
+    pnp_cfg = _pnp_config(cfg)
     p["poses"] = pnp.run(pnp_cfg, p["matches"], out / f"poses{sfx}.h5", out / f"poses_pnp{sfx}.txt",
                          overwrite=overwrite, progress=step("pnp"), scene=src)
     start = p["poses"]
@@ -79,8 +79,7 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
                                             progress=step("guided pnp"), scene=src)
     final = out / f"poses{sfx}.txt"
     if cfg.refine_iterations > 0:
-        p["refined"] = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations, max_error=cfg.refine_max_error,
-                                                      max_image_pixels=cfg.max_image_pixels), start, src, images,
+        p["refined"] = refine.run(_refine_config(cfg), start, src, images,
                                   out / f"refined{sfx}.h5", poses_txt=final, overwrite=overwrite,
                                   progress=step("refining"), viz_dir=viz_dir,
                                   fallback=None if start == p["poses"] else p["poses"])
@@ -90,6 +89,19 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
         _retry(cfg, p, src, queries, images, model, out, sfx, overwrite, step("retrying"))
     p["poses_txt"] = final
     return p
+
+
+def _pnp_config(cfg: LocalizeConfig):
+    from .pnp import PnPConfig
+
+    return PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes)
+
+
+def _refine_config(cfg: LocalizeConfig):
+    from .refine import RefineConfig
+
+    return RefineConfig(iterations=cfg.refine_iterations, max_error=cfg.refine_max_error,
+                        max_image_pixels=cfg.max_image_pixels)
 
 
 def verified(r: dict) -> bool:
@@ -110,17 +122,15 @@ def _retry(cfg: LocalizeConfig, p: dict, src: Path, queries: dict, images, model
     feats = encode_scene.run(enc, p["scene"], model, out / "scene_feats_retry.h5", overwrite=overwrite)
     m = match.run(_match_config(cfg), feats, todo, images, model, out / f"matches_retry{sfx}.h5",
                   overwrite=overwrite, progress=progress)
-    pnp_cfg = pnp.PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes)
-    poses = pnp.run(pnp_cfg, m, out / f"poses_retry{sfx}.h5", out / f"poses_retry{sfx}.txt", overwrite=overwrite,
+    poses = pnp.run(_pnp_config(cfg), m, out / f"poses_retry{sfx}.h5", out / f"poses_retry{sfx}.txt", overwrite=overwrite,
                     scene=src)
-    ref = refine.run(refine.RefineConfig(iterations=cfg.refine_iterations, max_error=cfg.refine_max_error,
-                                         max_image_pixels=cfg.max_image_pixels), poses, src, images,
+    ref = refine.run(_refine_config(cfg), poses, src, images,
                      out / f"refined_retry{sfx}.h5", poses_txt=out / f"refined_retry{sfx}.txt", overwrite=overwrite)
     better = [n for n, r in pnp.read_results(ref).items() if verified(r)]
     p.update(scene_features_retry=feats, matches_retry=m, poses_retry=poses, refined_retry=ref)
-    if better:
+    if better:  # else refine's poses.txt stands
         replace_queries(p["refined"], ref, better, {"retry": f"scene samples {cfg.retry_samples}"})
-    pnp.write_poses_txt(p["refined"], out / f"poses{sfx}.txt")
+        pnp.write_poses_txt(p["refined"], out / f"poses{sfx}.txt")
 
 
 def replace_queries(target: Path, source: Path, names: list[str], attrs: dict) -> None:

@@ -30,17 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..synthlib.paths import _axis_angle, look_at
+
 MIN_COVER = 0.85  # share of pixels with alpha > 0.5
 MIN_NEAR = 0.15   # the 2nd percentile of the depth, as a share of the scene's median depth
 TRIES = 20        # poses tried per kept view
-
-
-def _rot(axis: int, deg: float) -> np.ndarray:
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    i, j = [k for k in range(3) if k != axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
 
 
 def perturb_pose(cam_from_world: np.ndarray, rng: np.random.Generator, depth: float, shift: float, turn: float,
@@ -50,8 +44,8 @@ def perturb_pose(cam_from_world: np.ndarray, rng: np.random.Generator, depth: fl
     C = -R.T @ t
     off_cam = np.array([rng.uniform(-1, 1), rng.uniform(-0.5, 0.5), rng.uniform(-1, 2)]) * shift * depth
     C_new = C + R.T @ off_cam
-    dR = _rot(2, rng.uniform(-turn, turn)) @ _rot(0, rng.uniform(-turn, turn)) @ _rot(1, rng.uniform(-turn, turn))
-    R_new = dR @ R  # rotation about the camera's own axes
+    roll, pitch, yaw = (math.radians(rng.uniform(-turn, turn)) for _ in range(3))
+    R_new = _axis_angle([0, 0, roll]) @ _axis_angle([pitch, 0, 0]) @ _axis_angle([0, -yaw, 0]) @ R  # camera axes
     return np.concatenate([R_new, (-R_new @ C_new)[:, None]], 1)
 
 
@@ -71,18 +65,13 @@ def aim_pose(cam_from_world: np.ndarray, K: np.ndarray, depth_HW: np.ndarray, rn
     back = (C - X) / np.linalg.norm(C - X)
     axis = np.cross(back, R.T @ rng.normal(size=3))  # a random axis across the ray
     axis /= np.linalg.norm(axis)
-    a = math.radians(rng.uniform(0, orbit))
-    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    Rot = np.eye(3) + math.sin(a) * Kx + (1 - math.cos(a)) * Kx @ Kx
+    Rot = _axis_angle(axis * math.radians(rng.uniform(0, orbit)))
     r = np.linalg.norm(C - X) * rng.uniform(0.5, 1.2)
     C_new = X + Rot @ back * r
-    f = (X - C_new) / r
     up = -R[1]  # the photo's up, in the world
-    right = np.cross(f, up)
-    if np.linalg.norm(right) < 1e-6:
+    if np.linalg.norm(np.cross(X - C_new, up)) < 1e-6 * r:
         return None
-    right /= np.linalg.norm(right)
-    R_new = _rot(2, rng.uniform(-turn, turn)) @ np.stack([right, np.cross(f, right), f])
+    R_new = look_at(C_new, X, math.radians(rng.uniform(-turn, turn)), up=up)
     return np.concatenate([R_new, (-R_new @ C_new)[:, None]], 1), float(r)
 
 
