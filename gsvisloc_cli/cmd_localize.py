@@ -14,7 +14,8 @@ from .weights import resolve_model
 @app.command("localize")
 @guarded("localize")
 def localize_cmd(
-    scene: Path = typer.Option(..., "--scene", help="The 3DGS (.ply, .splat or INRIA output folder)."),
+    scene: Path = typer.Option(..., "--scene", help="The 3DGS (.ply, .splat or INRIA output folder; with --map "
+                                                    "render also a scene folder, whose cameras the map renders)."),
     query: Optional[Path] = typer.Option(None, "--query", help="One query image."),
     camera: Optional[str] = typer.Option(None, "--camera", help="Its camera 'MODEL W H params...' (else EXIF, "
                                                                 "else a 60 degree field of view)."),
@@ -22,6 +23,13 @@ def localize_cmd(
     images: Optional[Path] = typer.Option(None, "--images", help="Folder the query names are relative to."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (NAME.safetensors + "
                                                                      "NAME.json; default: the shipped model)."),
+    map_kind: str = typer.Option("network", "--map", help="network: the trained model's matches; render: no "
+                                 "training, SIFT features of 3DGS renders lifted with their depth (see encode-scene "
+                                 "--map render)."),
+    map_views: str = typer.Option("auto", "--map-views", help="--map render: auto (the scene folder's cameras, else "
+                                  "sampled), orbit, inside, or a scene folder whose training cameras are rendered."),
+    map_extra_views: int = typer.Option(300, "--map-extra-views", min=0, help="--map render: sampled views added "
+                                        "to the cameras' (views where no photo was taken)."),
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (every stage's artifact, poses.txt)."),
     refine_iterations: int = typer.Option(3, help="GS-CPR iterations (0: PnP poses only)."),
     visibility_passes: int = typer.Option(2, help="PnP solved again this many times on the matches whose scene "
@@ -63,13 +71,16 @@ def localize_cmd(
     qdict, folder = query_set(query, queries, images, camera, max_image_pixels, quiet)
     if oracle_matches and gt is None:
         raise InputError("--oracle-matches needs --gt (the poses the matches are made from)")
-    if not oracle_matches:
+    if map_kind == "render" and model is not None:
+        raise InputError("--map render uses no model: leave out --model")
+    if not oracle_matches and map_kind != "render":
         model = resolve_model(model)
     w, h = parse_image_size(image_size)
     cfg = localize.LocalizeConfig(refine_iterations=refine_iterations, threshold=threshold, image_width=w,
                                   image_height=h, device=device, max_image_pixels=max_image_pixels,
                                   fine_readout=fine_readout, scene_samples=scene_samples,
-                                  visibility_passes=visibility_passes, guided=guided, retry_samples=retry_samples)
+                                  visibility_passes=visibility_passes, guided=guided, retry_samples=retry_samples,
+                                  map=map_kind, map_views=map_views, map_extra_views=map_extra_views)
     oracle_gt = None
     if oracle_matches:
         from stages import evaluate
@@ -77,7 +88,7 @@ def localize_cmd(
         oracle_gt = evaluate.load_gt(gt)
         if not quiet:
             warn("ORACLE MATCHES: the 3D-2D matches are made from the --gt poses, not by the network")
-    paths = localize.run(cfg, scene, qdict, folder, None if oracle_matches else model, output,
+    paths = localize.run(cfg, scene, qdict, folder, None if oracle_matches or map_kind == "render" else model, output,
                          shard=match.parse_shard(shard), overwrite=overwrite, viz_dir=viz, oracle_gt=oracle_gt)
     final = paths.get("refined", paths["poses"])
     res, first = pnp.read_results(final), pnp.read_results(paths["poses"])

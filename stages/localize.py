@@ -17,6 +17,10 @@ matches_retry.h5), solved (poses_retry.h5) and refined (refined_retry.h5); a que
 accepted takes that result in refined.h5 (attribute ``retry``). A view still unverified keeps its pose with the
 reason, which ``localize`` prints (EXPERIMENTS.md, "H-RT").
 
+With ``map = "render"`` no network is used: the matches are made against the training-free render map
+(:mod:`stages.render_map`, built once into OUT_DIR/render_map.h5 from the scene folder's cameras or sampled views),
+then PnP with its visibility passes and refinement as above (no guided match, no retry: both are the network's).
+
 With ``shard = (K, N)`` the per-query artifacts get a ``.K-of-N`` suffix; ``merge`` joins the shards.
 With ``oracle_gt`` (ground-truth poses) the matches are made from the ground truth instead of the network
 (:mod:`stages.oracle`): no model is needed, which checks the rest of the chain, and its resume, for real.
@@ -29,6 +33,9 @@ from typing import Callable
 
 from .errors import InputError
 from .images import DEFAULT_MAX_PIXELS
+
+
+MAPS = ("network", "render")
 
 
 @dataclass(frozen=True)
@@ -46,6 +53,13 @@ class LocalizeConfig:
     scene_samples: int | None = None  # subsamples of the scene encoded and matched (None: encode-scene's default)
     guided: bool = True  # a guided match and PnP around the first PnP poses (network matches only)
     retry_samples: int = 8  # scene subsamples of the second hypothesis for unverified views (0: no retry)
+    map: str = "network"  # network (a trained model's matches) | render (the training-free render map, no model)
+    map_views: str = "auto"  # render map: auto | orbit | inside | a scene folder whose cameras are rendered
+    map_extra_views: int = 300  # render map: sampled views added to the cameras'
+
+    def __post_init__(self):
+        if self.map not in MAPS:
+            raise InputError(f"--map {self.map!r}: expected one of {', '.join(MAPS)}")
 
 
 def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Path, model: str | Path | None,
@@ -58,19 +72,23 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sfx = "" if shard is None else f".{shard[0]}-of-{shard[1]}"
-    src = resolve_scene_path(scene)
     step = (lambda name: (lambda d, n: progress(name, d, n))) if progress else (lambda name: None)
     if oracle_gt is not None:
+        src = resolve_scene_path(scene)
         p = _oracle_matches(src, queries, oracle_gt, out, sfx, shard, overwrite)
+    elif cfg.map == "render":
+        p = _render_map_matches(cfg, scene, queries, images, out, sfx, shard, overwrite, step)
+        src = p.pop("scene_ply")
     elif model is None:
-        raise InputError("localize needs --model CKPT (or --oracle-matches with --gt)")
+        raise InputError("localize needs --model CKPT, --map render (no model), or --oracle-matches with --gt")
     else:
+        src = resolve_scene_path(scene)
         p = _network_matches(cfg, src, queries, images, model, out, sfx, shard, overwrite, step("matching"))
     pnp_cfg = _pnp_config(cfg)
     p["poses"] = pnp.run(pnp_cfg, p["matches"], out / f"poses{sfx}.h5", out / f"poses_pnp{sfx}.txt",
                          overwrite=overwrite, progress=step("pnp"), scene=src)
     start = p["poses"]
-    if cfg.guided and oracle_gt is None:
+    if cfg.guided and oracle_gt is None and cfg.map == "network":
         p["matches_guided"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
                                         out / f"matches_guided{sfx}.h5", overwrite=overwrite, shard=shard,
                                         progress=step("guided matching"), prior=p["poses"], prior_scene=src)
@@ -85,7 +103,7 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
                                   fallback=None if start == p["poses"] else p["poses"])
     else:
         pnp.write_poses_txt(start, final)
-    if cfg.refine_iterations > 0 and cfg.retry_samples > 0 and oracle_gt is None:
+    if cfg.refine_iterations > 0 and cfg.retry_samples > 0 and oracle_gt is None and cfg.map == "network":
         _retry(cfg, p, src, queries, images, model, out, sfx, overwrite, step("retrying"))
     p["poses_txt"] = final
     return p
@@ -165,6 +183,25 @@ def _network_matches(cfg: LocalizeConfig, src: Path, queries: dict, images: str 
     p["scene_features"] = encode_scene.run(enc, p["scene"], model, out / "scene_feats.h5", overwrite=overwrite)
     p["matches"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
                              out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard, progress=progress)
+    return p
+
+
+def _render_map_matches(cfg: LocalizeConfig, scene, queries: dict, images, out: Path, sfx: str, shard,
+                        overwrite: bool, step) -> dict[str, Path]:
+    """The render map (built once into OUT/render_map.h5) and the queries' matches against it."""
+    from . import render_map
+
+    views, cameras = cfg.map_views, None
+    if views not in render_map.VIEW_SOURCES:
+        views, cameras = "cameras", Path(views)
+    mcfg = render_map.RenderMapConfig(views=views, extra_views=cfg.map_extra_views)
+    src, _ = render_map.scene_source(scene, cameras, views)
+    p = {"scene_ply": src}
+    p["render_map"] = render_map.build(mcfg, scene, out / "render_map.h5", cameras=cameras, overwrite=overwrite,
+                                       progress=step("rendering the map"))
+    p["matches"] = render_map.match_run(render_map.RenderMatchConfig(max_image_pixels=cfg.max_image_pixels),
+                                        p["render_map"], queries, images, out / f"matches{sfx}.h5",
+                                        overwrite=overwrite, shard=shard, progress=step("matching"))
     return p
 
 

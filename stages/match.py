@@ -268,6 +268,6 @@ def summary(path: str | Path) -> dict:
     with open_h5(path, "matches") as f:
         names = query_names(f)
         counts = {n: int(f[n]["keypoints"].shape[0]) for n in names}
-        return {"output": str(path), "scene_id": str(f.attrs["scene_id"]), "model_id": str(f.attrs["model_id"]),
+        return {"output": str(path), "scene_id": str(f.attrs["scene_id"]), "model_id": str(f.attrs.get("model_id", "")),
                 "num_queries": len(names), "matches_per_query": counts,
                 "median_matches": float(np.median(list(counts.values()))) if counts else 0.0}

@@ -223,10 +223,14 @@ def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: s
                 qcfg = config
                 if config.max_error is None:
                     qcfg = replace(config, max_error=DEFAULT_MAX_ERROR)
-                    if "network_size" in g.attrs and "image_size" in g.attrs:
+                    if "pixel_error" in g.attrs:  # the matcher's own precision (render-map SIFT matches)
+                        qcfg = replace(config, max_error=float(g.attrs["pixel_error"]))
+                    elif "network_size" in g.attrs and "image_size" in g.attrs:
                         (w, h), (wn, hn) = g.attrs["image_size"], g.attrs["network_size"]
                         qcfg = replace(config, max_error=auto_max_error(model_cfg, (w / wn, h / hn)))
                 r = solve(kp, X, cam, qcfg) if gaussians is None else solve_visible(kp, X, cam, qcfg, gaussians)
+                if not r.success and g.attrs.get("reason"):  # what the matcher found wanting (too few features)
+                    r.reason = f"{g.attrs['reason']}; {r.reason}"
                 ds, attrs = result_datasets(r)
                 writer.add(name, ds, {**attrs, "camera": str(g.attrs["camera"]), "max_error": qcfg.max_error})
                 if progress:

@@ -1,7 +1,7 @@
 """HDF5 artifacts: one file per stage, with provenance on the root and validation on read.
 
 Root attributes on every file:
-  format          scene | scene_features | matches | poses
+  format          scene | scene_features | matches | poses | render_map
   schema_version  int, :data:`SCHEMA_VERSION`
   gsvisloc_version
   config          the resolved stage config, JSON
@@ -30,6 +30,7 @@ REQUIRED = {
     "scene_features": ["points", "features"],
     "matches": [],
     "poses": [],
+    "render_map": ["points3D", "descriptors", "view_index", "views/cam_from_world"],
 }
 # datasets every query group of a format holds (a group without one is an incomplete file, not a crash)
 REQUIRED_PER_QUERY = {
