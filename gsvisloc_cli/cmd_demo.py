@@ -18,7 +18,8 @@ def demo_cmd(
     unseen: bool = typer.Option(False, "--unseen", "--cross-scene",
                                 help="Use the shipped default model instead of the room's own: it was trained on "
                                      "another room (README, The shipped models) and never saw this one, so this "
-                                     "is a zero-shot figure (scripts/eval_unseen.py measures more scenes)."),
+                                     "is a zero-shot figure (scripts/eval_unseen.py measures more scenes); the "
+                                     "training-free render map's figures are printed beside it."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (default: the demo room's "
                                                                      "model; with --unseen the shipped default)."),
     oracle_matches: bool = typer.Option(False, "--oracle-matches", help="Matches from the ground truth instead of "
@@ -48,17 +49,21 @@ def demo_cmd(
     if not oracle_matches:
         model = resolve_model(model, "default" if unseen else "demo_room")
     res = demo.run(work, model, oracle_matches, refine_iterations, log=(lambda s: None) if quiet else
-                   (lambda s: err.print(s, soft_wrap=True)))
+                   (lambda s: err.print(s, soft_wrap=True)), with_render_map=unseen and not oracle_matches)
     res["what"] = title
     if not quiet:
         t = Table(box=box.SIMPLE_HEAD, title=f"demo room, {res['scene']['queries']} held-out views: {title}", title_justify="left",
                   caption="before refine: PnP on the matches; guided: PnP on the matches made again around "
-                          "those poses (network only); after: GS-CPR, "
+                          "those poses (network only); render map: no network, no training (SIFT on 3DGS renders "
+                          "sampled in the room); after: GS-CPR, "
                           f"{refine_iterations} iterations; recall within each threshold",
                   caption_justify="left")
         for c in ("", "localized", "median", "<1cm,1°", "<5cm,5°", "<10cm,5°"):
             t.add_column(c, no_wrap=True)
         rows = (("before refine", res["pnp"]), ("guided", res["guided"]), ("after refine", res["final"]))
+        if res["render_map"]:
+            rows += (("render map, pnp", res["render_map"]["pnp"]),
+                     ("render map, refined", res["render_map"]["final"]))
         for label, m in ((label, m) for label, m in rows if m is not None):
             r = m["recall"]
             t.add_row(label, f"{m['num_localized']}/{m['num_queries']}",

@@ -10,7 +10,8 @@ this is the same ``scene.ply`` and the same images as the full synth scene).
 
 The network's real pipeline runs (match -> pnp -> refine) with the model given: the CLI passes the demo room's
 single-scene model, or with ``--unseen`` the shipped default model (a single-scene model of another room, so
-a zero-shot figure). With ``oracle=True`` the matches come from the ground truth, which checks
+a zero-shot figure; ``with_render_map`` adds the training-free render map's figures, its views sampled from the
+3DGS alone, :mod:`stages.render_map`). With ``oracle=True`` the matches come from the ground truth, which checks
 pnp, refine and evaluate but not the network, and the output says so.
 """
 from __future__ import annotations
@@ -88,7 +89,7 @@ def _settings_digest() -> str:
 
 
 def run(work: str | Path | None = None, model: str | Path | None = None, oracle: bool = False,
-        refine_iterations: int = 3, log=print) -> dict:
+        refine_iterations: int = 3, log=print, with_render_map: bool = False) -> dict:
     from . import evaluate, localize, pnp, prep_gs, refine
     from .geometry import read_poses, read_queries
     from .oracle import oracle_matches
@@ -131,7 +132,19 @@ def run(work: str | Path | None = None, model: str | Path | None = None, oracle:
     after = evaluate.run(evaluate.EvalConfig(), final, scene_dir / "gt_test.txt", out / "metrics.json",
                          plot=out / "cdf.png", scene_name="demo room")
     info = json.loads((scene_dir / "demo.json").read_text())
-    return {"oracle": oracle, "work": str(work), "run_dir": str(out), "pnp": before, "guided": guided, "final": after,
+    rendered = None
+    if with_render_map:  # the training-free path beside the network: views sampled from the 3DGS alone
+        log("render map: rendering views sampled in the room (no cameras, no training), then matching")
+        rout = work / f"render_map_{_settings_digest()}"
+        rp = localize.run(localize.LocalizeConfig(refine_iterations=refine_iterations, map="render"),
+                          scene_dir / "scene.ply", queries, scene_dir / "images", None, rout)
+        rendered = {"pnp": evaluate.run(evaluate.EvalConfig(), rp["poses"], scene_dir / "gt_test.txt",
+                                        rout / "metrics_pnp.json", scene_name="demo room (render map, pnp)"),
+                    "final": evaluate.run(evaluate.EvalConfig(), rp.get("refined", rp["poses"]),
+                                          scene_dir / "gt_test.txt", rout / "metrics.json",
+                                          scene_name="demo room (render map)"),
+                    "run_dir": str(rout)}
+    return {"oracle": oracle, "render_map": rendered, "work": str(work), "run_dir": str(out), "pnp": before, "guided": guided, "final": after,
             "metrics": str(out / "metrics.json"),
             "plot": str(out / "cdf.png"), "model": None if oracle else str(model),
             "scene": {"gaussians": info["gaussians"], "queries": len(info["queries"])}}
