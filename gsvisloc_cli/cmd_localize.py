@@ -41,8 +41,9 @@ def localize_cmd(
                                       "unverified keeps its pose and says why."),
     guided: bool = typer.Option(True, "--guided/--no-guided", help="Match again around the PnP poses (the "
                                 "network's fine level places each point the 3DGS shows there in the cell the pose "
-                                "projects it to) and solve PnP again; refinement starts from these poses "
-                                "(poses_guided.txt; poses_pnp.txt keeps the first PnP's)."),
+                                "projects it to; with --map render each keypoint is matched among the map points "
+                                "the 3DGS shows there that project near it) and solve PnP again; refinement starts "
+                                "from these poses (poses_guided.txt; poses_pnp.txt keeps the first PnP's)."),
     threshold: Optional[float] = ThresholdOpt,
     fine_readout: Optional[str] = typer.Option(None, "--fine-readout", help="A fine match's position: mean (the "
                                                "heatmap's expectation) or peak (near its maximum); default: the "

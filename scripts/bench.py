@@ -4,6 +4,7 @@
     python3 scripts/bench.py prep-gs [--gaussians 1000000] [--repeat 3]
     python3 scripts/bench.py train-step --scene DIR [--train-gaussians 80000] [--variant KEY=VALUE ...]
     python3 scripts/bench.py guided --scene DIR [--model CKPT]
+    python3 scripts/bench.py render-map
     python3 scripts/bench.py all
 
 Each case prints a markdown section with the machine, what was measured and whether the target holds.
@@ -301,6 +302,14 @@ def _bench_refine(args) -> str:
     from bench_pose import bench_refine
 
     return bench_refine(args)
+
+
+@case("render-map")
+def _bench_render_map(args) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_pose import bench_render_map
+
+    return bench_render_map(args)
 
 
 @case("train-step")

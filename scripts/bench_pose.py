@@ -1,4 +1,4 @@
-"""Benchmark cases ``pnp``, ``pnp-visibility`` and ``refine`` (registered by scripts/bench.py).
+"""Benchmark cases ``pnp``, ``pnp-visibility``, ``refine`` and ``render-map`` (registered by scripts/bench.py).
 
 pnp: 2,000 matches (30% outliers, 1 px noise) of a room-sized scene, our LO-RANSAC + refinement (pycolmap)
 against ``cv2.solvePnPRansac`` (+ ``cv2.solvePnPRefineLM`` on its inliers) on the same matches.
@@ -6,6 +6,8 @@ pnp-visibility: ``pnp --scene``'s re-solve (depth renders at 640x480 + PnP again
 300K-Gaussian synth room: 300 matches of points on the surface a test view shows, 150 of points hidden behind it
 whose keypoints are 3 px off (as a network matches points the view does not see).
 refine: one GS-CPR iteration (render 640x480, SIFT both images, lift, PnP) on the same room.
+render-map: the training-free map built on a 300K-Gaussian room (cameras + sampled views, and the .ply alone),
+and one query matched against it.
 """
 from __future__ import annotations
 
@@ -162,3 +164,48 @@ def bench_refine(args) -> str:
                       "| measure | value | target | holds |", "|---|---|---|---|",
                       f"| render + SIFT on both images + lift + PnP (median of {len(times)} views) | {t:.2f} s | "
                       f"<= 1.5 s | {'yes' if t <= 1.5 else 'NO'} |"])
+
+
+def bench_render_map(args) -> str:
+    """The render map's build on a 300K-Gaussian synth room (150 mapping cameras, 131 after the every-8th hold-out,
+    plus the default 300 sampled views; and from the .ply alone, 150 sampled views), its peak memory, and the
+    matching of one query (SIFT + retrieval + ratio test) against it."""
+    import resource
+
+    from stages import render_map, synth
+    from stages.geometry import read_queries
+    from stages.images import read_rgb
+    from stages.matchers.sift import SiftMatcher
+
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "room"
+        synth.run(synth.preset("default", num_gaussians=300_000, num_train=150, num_test=4), out)
+        n = sum(1 for _ in open(out / "gt_train.txt"))
+        for label, scene, extra in ((f"{n} mapping cameras (every 8th held out) + 300 sampled", out, 300),
+                                    ("the .ply alone: 150 sampled views", out / "scene.ply", 300)):
+            t = time.perf_counter()
+            path = render_map.build(render_map.RenderMapConfig(extra_views=extra), scene, Path(d) / f"{extra}{len(rows)}.h5")
+            wall = time.perf_counter() - t
+            s = render_map.summary(path)
+            rows.append(f"| build: {label} | {s['num_views']} views, {s['num_points']:,} points | {wall:.1f} s | "
+                        f"<= 120 s | {'yes' if wall <= 120 else 'NO'} |")
+        m = render_map.load_map(path)
+        index = render_map.MapIndex(m)
+        cfg = render_map.RenderMatchConfig()
+        sift = SiftMatcher(max_keypoints=cfg.max_keypoints)
+        times = []
+        for name in read_queries(out / "queries_with_intrinsics.txt"):
+            rgb = read_rgb(out / "images" / name)
+            for _ in range(2):  # the first is a warm-up
+                t = time.perf_counter()
+                _, desc, _ = render_map.query_features(rgb, cfg, sift)
+                render_map.match_features(index, desc, cfg)
+                dt = time.perf_counter() - t
+            times.append(dt)
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rows.append(f"| match one 640x480 query (SIFT, retrieval, ratio test; median of {len(times)}) | against the last "
+                f"map | {float(np.median(times)):.2f} s | - | - |")
+    return "\n".join(["### render map: build and match, 300K-Gaussian synth room, 640x480 renders", "",
+                      f"Peak RSS of the process: {rss:.0f} MB.", "",
+                      "| measure | size | time | target | holds |", "|---|---|---|---|---|", *rows])

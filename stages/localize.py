@@ -4,7 +4,7 @@ OUT_DIR so that a rerun (or a killed run) continues where it stopped:
   OUT_DIR/scene.h5, scene_feats.h5, matches.h5, poses.h5 (+ poses_pnp.txt), matches_guided.h5,
   poses_guided.h5 (+ poses_guided.txt), refined.h5, poses.txt
 
-``guided`` (the default with a network): the PnP poses are the prior of a second, guided match (:mod:`stages.match`:
+``guided`` (the default): the PnP poses are the prior of a second, guided match (:mod:`stages.match`:
 the network's fine level places every point the 3DGS shows at the prior in the cell the prior projects it to), PnP
 is solved again on those matches, and refinement starts from these poses (from the first PnP's where none of its
 iterations is accepted: :mod:`stages.refine`'s fallback). poses_pnp.txt stays the poses of the first PnP, so that
@@ -19,7 +19,9 @@ reason, which ``localize`` prints (EXPERIMENTS.md, "H-RT").
 
 With ``map = "render"`` no network is used: the matches are made against the training-free render map
 (:mod:`stages.render_map`, built once into OUT_DIR/render_map.h5 from the scene folder's cameras or sampled views),
-then PnP with its visibility passes and refinement as above (no guided match, no retry: both are the network's).
+then PnP with its visibility passes, a guided match around the first PnP's poses (each query keypoint matched
+among the map points the 3DGS shows there that project near it) and PnP again, and refinement as above (no retry:
+it re-encodes the scene for the network).
 
 With ``shard = (K, N)`` the per-query artifacts get a ``.K-of-N`` suffix; ``merge`` joins the shards.
 With ``oracle_gt`` (ground-truth poses) the matches are made from the ground truth instead of the network
@@ -51,7 +53,7 @@ class LocalizeConfig:
     max_image_pixels: int = DEFAULT_MAX_PIXELS
     fine_readout: str | None = None  # None: the model's
     scene_samples: int | None = None  # subsamples of the scene encoded and matched (None: encode-scene's default)
-    guided: bool = True  # a guided match and PnP around the first PnP poses (network matches only)
+    guided: bool = True  # a guided match and PnP around the first PnP poses
     retry_samples: int = 8  # scene subsamples of the second hypothesis for unverified views (0: no retry)
     map: str = "network"  # network (a trained model's matches) | render (the training-free render map, no model)
     map_views: str = "auto"  # render map: auto | orbit | inside | a scene folder whose cameras are rendered
@@ -88,10 +90,18 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
     p["poses"] = pnp.run(pnp_cfg, p["matches"], out / f"poses{sfx}.h5", out / f"poses_pnp{sfx}.txt",
                          overwrite=overwrite, progress=step("pnp"), scene=src)
     start = p["poses"]
-    if cfg.guided and oracle_gt is None and cfg.map == "network":
-        p["matches_guided"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
-                                        out / f"matches_guided{sfx}.h5", overwrite=overwrite, shard=shard,
-                                        progress=step("guided matching"), prior=p["poses"], prior_scene=src)
+    if cfg.guided and oracle_gt is None:
+        if cfg.map == "render":
+            from . import render_map
+
+            p["matches_guided"] = render_map.match_run(
+                _render_match_config(cfg), p["render_map"], queries, images, out / f"matches_guided{sfx}.h5",
+                overwrite=overwrite, shard=shard, progress=step("guided matching"), prior=p["poses"],
+                prior_scene=src)
+        else:
+            p["matches_guided"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
+                                            out / f"matches_guided{sfx}.h5", overwrite=overwrite, shard=shard,
+                                            progress=step("guided matching"), prior=p["poses"], prior_scene=src)
         p["poses_guided"] = start = pnp.run(pnp_cfg, p["matches_guided"], out / f"poses_guided{sfx}.h5",
                                             out / f"poses_guided{sfx}.txt", overwrite=overwrite,
                                             progress=step("guided pnp"), scene=src)
@@ -132,8 +142,10 @@ def _retry(cfg: LocalizeConfig, p: dict, src: Path, queries: dict, images, model
     """The second hypothesis for unverified queries (module docstring); updates refined.h5 and poses.txt."""
     from . import encode_scene, match, pnp, refine
 
-    todo = {n: queries[n] for n, r in pnp.read_results(p["refined"]).items()
-            if not verified(r) and not r["retry"]}
+    done = pnp.read_results(p["refined"])
+    # the views refine left unverified: those a retry already replaced are still among them, so that a rerun asks
+    # for the same queries as the cached retry artifacts hold
+    todo = {n: queries[n] for n, r in done.items() if not verified(r) or r["retry"]}
     if not todo:
         return
     enc = encode_scene.EncodeConfig(device=cfg.device, samples=cfg.retry_samples)
@@ -144,7 +156,7 @@ def _retry(cfg: LocalizeConfig, p: dict, src: Path, queries: dict, images, model
                     scene=src)
     ref = refine.run(_refine_config(cfg), poses, src, images,
                      out / f"refined_retry{sfx}.h5", poses_txt=out / f"refined_retry{sfx}.txt", overwrite=overwrite)
-    better = [n for n, r in pnp.read_results(ref).items() if verified(r)]
+    better = [n for n, r in pnp.read_results(ref).items() if verified(r) and not done[n]["retry"]]
     p.update(scene_features_retry=feats, matches_retry=m, poses_retry=poses, refined_retry=ref)
     if better:  # else refine's poses.txt stands
         replace_queries(p["refined"], ref, better, {"retry": f"scene samples {cfg.retry_samples}"})
@@ -199,10 +211,16 @@ def _render_map_matches(cfg: LocalizeConfig, scene, queries: dict, images, out: 
     p = {"scene_ply": src}
     p["render_map"] = render_map.build(mcfg, scene, out / "render_map.h5", cameras=cameras, overwrite=overwrite,
                                        progress=step("rendering the map"))
-    p["matches"] = render_map.match_run(render_map.RenderMatchConfig(max_image_pixels=cfg.max_image_pixels),
-                                        p["render_map"], queries, images, out / f"matches{sfx}.h5",
-                                        overwrite=overwrite, shard=shard, progress=step("matching"))
+    p["matches"] = render_map.match_run(_render_match_config(cfg), p["render_map"], queries, images,
+                                        out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard,
+                                        progress=step("matching"))
     return p
+
+
+def _render_match_config(cfg: LocalizeConfig):
+    from .render_map import RenderMatchConfig
+
+    return RenderMatchConfig(max_image_pixels=cfg.max_image_pixels)
 
 
 def _match_config(cfg: LocalizeConfig):

@@ -118,17 +118,19 @@ def train(scenes: Sequence[Path], run_dir: Path, mode: str, train_args: Sequence
     return best if best.is_file() else run_dir / "last.safetensors"
 
 
-def localize(scene: Path, model: Path, out: Path, localize_args: Sequence[str],
+def localize(scene: Path, model: Path | None, out: Path, localize_args: Sequence[str],
              log: Callable[[str], None] = print, query_set: QuerySet | None = None) -> dict:
-    """Localize a scene's queries (``query_set``, default queries_with_intrinsics.txt against gt_test.txt); ->
-    {'pnp': metrics, 'guided': metrics (unless --no-guided), 'refined': metrics}."""
+    """Localize a scene's queries (``query_set``, default queries_with_intrinsics.txt against gt_test.txt) with
+    ``model``, or with the training-free render map of the scene folder's cameras when ``model`` is None; ->
+    {'pnp': metrics, 'guided': metrics (network, unless --no-guided), 'refined': metrics}."""
     from .evaluate import EvalConfig, run as evaluate
 
     if query_set is None:
         check_scene(scene)
         query_set = QuerySet("same-path", scene / "queries_with_intrinsics.txt", scene / "gt_test.txt")
-    _cli(["localize", "--scene", scene / "scene.ply", "--queries", query_set.queries,
-          "--images", scene / "images", "-m", model, "-o", out, "-q", *localize_args], log)
+    how = ["--scene", scene, "--map", "render"] if model is None else ["--scene", scene / "scene.ply", "-m", model]
+    _cli(["localize", *how, "--queries", query_set.queries, "--images", scene / "images", "-o", out, "-q",
+          *localize_args], log)
     res = {}
     for key, poses in (("pnp", out / "poses_pnp.txt"), ("guided", out / "poses_guided.txt"),
                        ("refined", out / "poses.txt")):

@@ -73,6 +73,8 @@ class RenderMatchConfig:
     ratio: float = 0.8          # Lowe's ratio test
     max_query_side: int = 1024  # the query image is resized to at most this long side for SIFT
     max_keypoints: int = 4000   # SIFT keypoints per query
+    guided_radius: float = 0.03  # guided (a prior pose): candidates within this share of the image's long side
+    visibility_tol: float = 0.1  # guided: relative depth tolerance of the visibility test (pnp's)
     max_image_pixels: int = DEFAULT_MAX_PIXELS
 
     def __post_init__(self):
@@ -396,6 +398,51 @@ def match_features(index: MapIndex, desc_M128: np.ndarray, cfg: RenderMatchConfi
     return np.concatenate(qi), np.concatenate(mi), np.concatenate(sc), np.asarray(top, np.int64)
 
 
+def guided_features(index: MapIndex, kp_M2: np.ndarray, desc_M128: np.ndarray, camera, cam_from_world: np.ndarray,
+                    depth_HW: np.ndarray, cfg: RenderMatchConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(query rows, map rows, scores = 1 - ratio) of guided matching around a prior pose: each query keypoint is
+    matched among the map points the 3DGS shows at the prior (``depth_HW`` rendered there) whose projection lies
+    within ``guided_radius`` x the image's long side of it, by descriptor with the ratio test; a runner-up within 2 %
+    of the depth of the best in 3D is the same surface point seen from another view and does not count against it."""
+    from scipy.spatial import cKDTree
+
+    from .geometry.cameras import project
+    from .pnp import visible_matches
+
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+    if len(kp_M2) == 0 or len(index.X) == 0:
+        return none
+    P = np.asarray(cam_from_world, np.float64)[:3]
+    vis = np.flatnonzero(visible_matches(index.X, camera, P, depth_HW, cfg.visibility_tol))
+    if len(vis) == 0:
+        return none
+    uv, _ = project(camera, P, index.X[vis])
+    q = desc_M128.astype(np.float32)
+    q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-6)
+    cand = cKDTree(uv).query_ball_point(kp_M2, cfg.guided_radius * max(camera.width, camera.height))
+    C = -P[:, :3].T @ P[:, 3]
+    qi, mi, sc = [], [], []
+    for i, c in enumerate(cand):
+        if not c:
+            continue
+        rows = vis[np.asarray(c)]
+        d = np.sqrt(np.maximum(2 - 2 * (index.D[rows] @ q[i]), 0))
+        o = np.argsort(d)
+        best = rows[o[0]]
+        score = 1.0
+        if len(o) > 1:
+            second = rows[o[1]]
+            ratio = d[o[0]] / max(d[o[1]], 1e-9)
+            same = np.linalg.norm(index.X[best] - index.X[second]) <= 0.02 * np.linalg.norm(index.X[best] - C)
+            if ratio >= cfg.ratio and not same:
+                continue
+            score = 1.0 - ratio
+        qi.append(i)
+        mi.append(best)
+        sc.append(score)
+    return np.asarray(qi, np.int64), np.asarray(mi, np.int64), np.asarray(sc, np.float32)
+
+
 def query_features(rgb_HW3: np.ndarray, cfg: RenderMatchConfig, sift) -> tuple[np.ndarray, np.ndarray, float]:
     """(keypoints in original pixels (M, 2), descriptors (M, 128), scale: original pixels per SIFT pixel)."""
     import cv2
@@ -412,8 +459,11 @@ def query_features(rgb_HW3: np.ndarray, cfg: RenderMatchConfig, sift) -> tuple[n
 
 def match_run(cfg: RenderMatchConfig, render_map: str | Path, queries: dict, images: str | Path,
               output: str | Path, overwrite: bool = False, shard: tuple[int, int] | None = None,
-              progress: Callable[[int, int], None] | None = None) -> Path:
-    """Match every query (``{name: pycolmap.Camera}``) to the render map; writes matches.h5 (module docstring)."""
+              progress: Callable[[int, int], None] | None = None, prior: str | Path | None = None,
+              prior_scene: str | Path | None = None) -> Path:
+    """Match every query (``{name: pycolmap.Camera}``) to the render map; writes matches.h5 (module docstring).
+    With ``prior`` (a poses.h5 of these queries) and ``prior_scene`` (the 3DGS): guided matching around each prior
+    pose (:func:`guided_features`); a query with no prior pose is matched as without one (attribute ``guided``)."""
     from .artifacts import BatchWriter, file_input
     from .geometry import camera_to_text
     from .images import check_size, read_rgb
@@ -428,7 +478,13 @@ def match_run(cfg: RenderMatchConfig, render_map: str | Path, queries: dict, ima
     inputs = {"render_map": file_input(render_map),
               "queries": {"count": len(names), "sha256": hashlib.sha256(
                   "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
-    config = {**cfg.to_json(), "matcher": "render_map", "map": m["config"]}
+    config = {**cfg.to_json(), "matcher": "render_map", "map": m["config"], "guided": prior is not None}
+    priors = {}
+    if prior is not None:
+        from .match import _load_prior
+        from .raster import render
+
+        priors, gaussians = _load_prior(prior, prior_scene, m["scene_id"], inputs)
     with BatchWriter(output, "matches", config=config, inputs=inputs, scene_id=m["scene_id"],
                      overwrite=overwrite) as writer:
         todo = [n for n in names if n not in writer.done]
@@ -438,14 +494,22 @@ def match_run(cfg: RenderMatchConfig, render_map: str | Path, queries: dict, ima
             h, w = rgb.shape[:2]
             check_size(images / name, w, h, cam)
             kp, desc, scale = query_features(rgb, cfg, sift)
-            qi, mi, sc, top = match_features(index, desc, cfg)
+            P = priors.get(name)
+            if P is not None:
+                qi, mi, sc = guided_features(index, kp, desc, cam, P, render(gaussians, cam, P).depth_HW, cfg)
+                top = np.zeros(0, np.int64)
+            else:
+                qi, mi, sc, top = match_features(index, desc, cfg)
             order = np.argsort(-sc, kind="stable")
             qi, mi, sc = qi[order], mi[order], sc[order]
             attrs = {"camera": camera_to_text(cam), "image_size": [w, h],
                      "pixel_error": SIFT_PIXEL_ERROR * scale, "retrieved_views": top.tolist()}
+            if prior is not None:
+                attrs["guided"] = P is not None
             if len(kp) < MIN_FEATURES or len(qi) < MIN_FEATURES:
-                attrs["reason"] = (f"too few features: {len(kp)} SIFT keypoints in the query, {len(qi)} matched to "
-                                   f"the {len(top)} map views it retrieved (the map holds {len(index.D)} points)")
+                where = "around the prior pose" if P is not None else f"to the {len(top)} map views it retrieved"
+                attrs["reason"] = (f"too few features: {len(kp)} SIFT keypoints in the query, {len(qi)} matched "
+                                   f"{where} (the map holds {len(index.D)} points)")
             writer.add(name, {"keypoints": kp[qi].reshape(-1, 2).astype(np.float32),
                               "points3D": index.X[mi].reshape(-1, 3).astype(np.float32),
                               "scores": sc.astype(np.float32), "point_ids": mi.astype(np.int64)}, attrs)

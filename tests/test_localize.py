@@ -277,6 +277,12 @@ def test_unverified_views_get_a_second_hypothesis_and_say_why(small_room, tiny_m
         assert s["queries"][n]["reason"].startswith("unverified: no iteration improved" if refined[n]["success"]
                                                     else "no initial pose")
     assert len(read_poses(out / "poses.txt")) == sum(x["success"] for x in refined.values())  # poses kept
+    # a rerun of a finished output, after a retry was kept for a view, redoes nothing and keeps it
+    kept = sorted(retried)[0]
+    localize.replace_queries(out / "refined.h5", out / "refined_retry.h5", [kept], {"retry": "scene samples 2"})
+    r = runner.invoke(app, args + ["-o", str(out), "--retry-samples", "2", "-q"])
+    assert r.exit_code == 0, r.output
+    assert read_results(out / "refined.h5")[kept]["retry"] == "scene samples 2"
     r = runner.invoke(app, args + ["-o", str(tmp_path / "table")])
     assert r.exit_code == 0 and all(refined[n]["reason"][:20] in r.stderr.replace("\n", "") for n in unverified)
     r = runner.invoke(app, args + ["-o", str(tmp_path / "none"), "--retry-samples", "0", "-q"])

@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from gsvisloc_cli.app import app
-from stages import render_map
+from stages import pnp, render_map
 from stages.errors import InputError
 
 runner = CliRunner()
@@ -105,6 +105,10 @@ def test_localize_with_the_render_map_needs_no_model(small_room, tmp_path):
             kp = f[n]["keypoints"][...]
             assert len(kp) > 0 and (kp >= 0).all() and (kp[:, 0] < 320).all() and (kp[:, 1] < 240).all()
             assert float(f[n].attrs["pixel_error"]) == render_map.SIFT_PIXEL_ERROR
+    with h5py.File(out / "matches_guided.h5", "r") as f:  # matched again around the first PnP's poses
+        first = pnp.read_results(out / "poses.h5")
+        assert json.loads(f.attrs["config"])["guided"] and any(r["success"] for r in first.values())
+        assert all(bool(f[n].attrs["guided"]) == r["success"] for n, r in first.items())
     with h5py.File(out / "poses.h5", "r") as f:  # pnp took the SIFT threshold, not the network default
         assert all(float(f[n].attrs["max_error"]) == render_map.SIFT_PIXEL_ERROR for n in res["queries"])
     gt, est = read_poses(small_room / "gt_test.txt"), read_poses(out / "poses.txt")
