@@ -74,8 +74,10 @@ def demo_cmd(
     if json_out:
         from stages.evaluate import _json_safe
 
-        print_json(_json_safe({k: ({kk: vv for kk, vv in v.items() if kk != "per_query"} if isinstance(v, dict)
-                                   and "per_query" in v else v) for k, v in res.items()}))
+        def brief(v):  # metrics without their per-query lists, at any depth
+            return {k: brief(x) for k, x in v.items() if k != "per_query"} if isinstance(v, dict) else v
+
+        print_json(_json_safe(brief(res)))
 
 
 def _num(v: float) -> str:

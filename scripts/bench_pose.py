@@ -167,7 +167,7 @@ def bench_refine(args) -> str:
 
 
 def bench_render_map(args) -> str:
-    """The render map's build on a 300K-Gaussian synth room (150 mapping cameras, 131 after the every-8th hold-out,
+    """The render map's build on a 300K-Gaussian synth room (its 150 mapping cameras
     plus the default 300 sampled views; and from the .ply alone, 150 sampled views), its peak memory, and the
     matching of one query (SIFT + retrieval + ratio test) against it."""
     import resource
@@ -182,7 +182,7 @@ def bench_render_map(args) -> str:
         out = Path(d) / "room"
         synth.run(synth.preset("default", num_gaussians=300_000, num_train=150, num_test=4), out)
         n = sum(1 for _ in open(out / "gt_train.txt"))
-        for label, scene, extra in ((f"{n} mapping cameras (every 8th held out) + 300 sampled", out, 300),
+        for label, scene, extra in ((f"{n} mapping cameras + 300 sampled", out, 300),
                                     ("the .ply alone: 150 sampled views", out / "scene.ply", 300)):
             t = time.perf_counter()
             path = render_map.build(render_map.RenderMapConfig(extra_views=extra), scene, Path(d) / f"{extra}{len(rows)}.h5")

@@ -9,7 +9,8 @@ and by ``gsvisloc localize -m CKPT`` for each ``--checkpoint`` (OUT/<checkpoint 
 nothing. "both" pools their poses per query: of the two refined poses, the one its render verified (an accepted
 refinement iteration) with more SIFT inliers, else the verified one, else the render map's; its "first PnP" column
 is the first PnP of the method whose refined pose was taken. Times: the map's build (its ``seconds`` attribute)
-and the wall time per query of the localize call, map build left out. Writes OUT/compare_maps.{md,json}.
+and the wall time per query of the localize call that made the outputs, map build left out (OUT/.../timing.json;
+none for outputs made before it). Writes OUT/compare_maps.{md,json}.
 """
 from __future__ import annotations
 
@@ -66,15 +67,19 @@ def main() -> None:
         res, results = {}, {}
         n = sum(1 for ln in qs.queries.read_text().splitlines() if ln.strip() and not ln.startswith("#"))
         for label, (ckpt, out) in runs.items():
+            timing = out / "timing.json"  # measured on the run that made the outputs (a cached rerun takes none)
+            fresh = not (out / "poses.txt").is_file()
             t0 = time.time()
             m = localize(a.scene, ckpt, out, [], log=lambda s: None, query_set=qs)
             wall = time.time() - t0
+            build = map_summary(out / "render_map.h5")["seconds"] if ckpt is None else None
+            if fresh:
+                timing.write_text(json.dumps({"seconds_map": build, "seconds_per_query": (wall - (build or 0)) / n}))
             results[label] = read_results(out / "refined.h5")
             reasons = {k: r["reason"] for k, r in results[label].items()}
-            build = map_summary(out / "render_map.h5")["seconds"] if ckpt is None else None
             res[label] = {k: set_summary(v, qs.depth, reasons if k == "refined" else None) for k, v in m.items()}
-            res[label]["seconds_map"] = build
-            res[label]["seconds_per_query"] = (wall - (build or 0)) / n
+            res[label].update(json.loads(timing.read_text()) if timing.is_file() else
+                              {"seconds_map": build, "seconds_per_query": None})
         gt = load_gt(qs.gt)
         names = sorted(gt)
         for c in a.checkpoint:

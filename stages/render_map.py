@@ -6,14 +6,17 @@ views: where the mapping cameras were when they are known (a scene folder's trai
 transforms.json, cameras.json, a synth folder; every 8th held out as training holds it out), otherwise views
 sampled over the scene (``orbit``: two spheres of cameras about an object, looking at its centre; ``inside``:
 positions in a room's free space, each looking in 12 directions; ``auto`` tells them apart by whether a camera
-at the scene's centre is surrounded by surfaces). Each render's OpenCV SIFT keypoints are lifted to 3D with its
+at the scene's centre is surrounded by surfaces); with cameras, ``extra_views`` sampled views are added (views where
+no photo was taken: on a room's other path 40 -> 60 % within 5 cm/5 deg before refinement, EXPERIMENTS.md "H-RM").
+Sampled views keep world z up in the image, which matters to nothing downstream (SIFT is rotation invariant). Each
+render's OpenCV SIFT keypoints are lifted to 3D with its
 depth (leaving out depth edges and pixels of low opacity, as refine does) and stored with their descriptors and
 the view they came from.
 
 The artifact (format ``render_map``): ``points3D (N, 3)`` float32, ``descriptors (N, 128)`` uint8 (OpenCV's SIFT
 values are integers up to 255), ``keypoints (N, 2)`` in the render, ``view_index (N,)`` int32, and
 ``views/cam_from_world (V, 3, 4)``, ``views/names``, ``views/cameras`` (text); attributes ``views_source``,
-``num_views``, ``num_points``, ``seconds``.
+``num_views``, ``num_points``, ``seconds`` (the build: loading, sampling views, rendering, SIFT, lifting).
 
 Matching (:func:`match_run`): the query's SIFT features (the image resized to at most ``max_query_side`` pixels
 on its long side) are matched to the map in two steps: every query descriptor's nearest neighbour among all
@@ -21,7 +24,8 @@ map descriptors votes for its view, the ``retrieval`` views with most votes are 
 the query's descriptors are matched with Lowe's ratio test; the pooled matches are written as the same
 ``matches.h5`` that ``pnp`` reads (``point_ids`` are rows of the map), with the attribute ``pixel_error`` (pnp's
 auto RANSAC threshold for them) and, when the query or the retrieved views hold too few features to solve a pose,
-a ``reason`` that pnp reports. Nearest neighbours are exact (a matrix product over the map), not approximate.
+a ``reason`` that pnp reports. Nearest neighbours are exact (a matrix product over the map, in blocks), not
+approximate. With a prior pose (a poses.h5 of the queries): guided matching, :func:`guided_features` ("H-RMG").
 """
 from __future__ import annotations
 
@@ -41,6 +45,7 @@ from .matchers.sift import CONTRAST as SIFT_CONTRAST
 VIEW_SOURCES = ("auto", "cameras", "orbit", "inside")
 SIFT_PIXEL_ERROR = 4.0  # pnp's RANSAC threshold for SIFT matches, in pixels of the image SIFT ran on
 MIN_FEATURES = 8       # fewer query keypoints or matches than this: "too few features"
+NN_BLOCK = 64_000_000  # float32 similarities computed at once in the nearest-neighbour search
 
 
 @dataclass(frozen=True)
@@ -220,39 +225,32 @@ def build(cfg: RenderMapConfig, scene: str | Path, output: str | Path, cameras: 
     src, cam_folder = scene_source(scene, cameras, cfg.views)
     scene_id = scene_digest(src)
     inputs = {"scene_ply": file_input(src, scene_id)}
-    if cam_folder is not None:
-        inputs["cameras"] = {"path": str(cam_folder.resolve())}
-    g = None
+    views = []
     if cam_folder is not None:
         views = camera_views(cam_folder, cfg.max_side)
-        source = f"cameras of {cam_folder}"
-        if cfg.extra_views:
-            g = load_gaussians(src)
-            kind = "inside" if is_inside(g, scene_frame(g)[0]) else "orbit"
-            views += sampled_views(g, replace(cfg, num_views=cfg.extra_views), kind)
-            source += f" + {cfg.extra_views} sampled: {kind}"
-    else:
-        g = load_gaussians(src)
-        kind = cfg.views
-        if kind in ("auto", "cameras"):
-            if kind == "cameras":
-                raise InputError("--map-views cameras needs a scene folder with cameras (sparse/0, transforms.json, "
-                                 "cameras.json)", scene)
-            kind = "inside" if is_inside(g, scene_frame(g)[0]) else "orbit"
-        views = sampled_views(g, cfg, kind)
-        source = f"sampled: {kind}"
-        if not views:
-            raise InputError(f"no free viewpoint found inside the scene for {kind} views; try --map-views orbit", src)
-    digest = hashlib.sha256("".join(f"{n} {camera_to_text(c)} {np.round(P, 9).tolist()}\n"
-                                    for n, c, P in views).encode()).hexdigest()
-    inputs["views"] = {"count": len(views), "sha256": digest}
+        digest = hashlib.sha256("".join(f"{n} {camera_to_text(c)} {np.round(P, 9).tolist()}\n"
+                                        for n, c, P in views).encode()).hexdigest()
+        inputs["cameras"] = {"path": str(cam_folder.resolve()), "count": len(views), "sha256": digest}
+    elif cfg.views == "cameras":
+        raise InputError("--map-views cameras needs a scene folder with cameras (sparse/0, transforms.json, "
+                         "cameras.json)", scene)
+    # sampled views follow from the scene and the config alone: an up-to-date file is known before sampling them
     if not overwrite and is_up_to_date(output, "render_map", cfg.to_json(), inputs):
         return output
-    if g is None:
-        g = load_gaussians(src)
+    t0 = time.time()
+    g = load_gaussians(src)
+    source = f"cameras of {cam_folder}" if cam_folder is not None else "sampled"
+    n_sampled = cfg.extra_views if cam_folder is not None else cfg.num_views
+    if n_sampled:
+        kind = cfg.views if cfg.views in ("orbit", "inside") else (
+            "inside" if is_inside(g, scene_frame(g)[0]) else "orbit")
+        sampled = sampled_views(g, replace(cfg, num_views=n_sampled), kind)
+        if not sampled and cam_folder is None:
+            raise InputError(f"no free viewpoint found inside the scene for {kind} views; try --map-views orbit", src)
+        views += sampled
+        source += f" + {len(sampled)} sampled: {kind}" if cam_folder is not None else f": {kind}"
     log(f"render map: {len(views)} views ({source})")
     sift = SiftMatcher(max_keypoints=cfg.max_keypoints, contrast=cfg.sift_contrast)
-    t0 = time.time()
     P, D, KP, V = [], [], [], []
     for i, (name, cam, M) in enumerate(views):
         K, *_ = camera_intrinsics(cam)
@@ -374,7 +372,8 @@ def match_features(index: MapIndex, desc_M128: np.ndarray, cfg: RenderMatchConfi
         return none
     q = desc_M128.astype(np.float32)
     q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-6)
-    nn = (q @ index.D.T).argmax(1)
+    step = max(1, int(NN_BLOCK // max(len(index.D), 1)))  # query rows a block: the similarities stay under 256 MB
+    nn = np.concatenate([(q[i:i + step] @ index.D.T).argmax(1) for i in range(0, len(q), step)])
     votes = np.bincount(index.view[nn], minlength=index.num_views)
     top = [int(v) for v in np.argsort(-votes, kind="stable")[:cfg.retrieval] if votes[v] > 0]
     qi, mi, sc = [], [], []

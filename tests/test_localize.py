@@ -153,7 +153,8 @@ def test_a_missing_shipped_model_is_a_clear_error(monkeypatch, small_room, tmp_p
 def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_default_one(demo_work):
     """`gsvisloc demo` runs the network chain with the demo room's single-scene model on the room's 19 held-out
     mapping views (README: Measured results); `--unseen` (also spelled `--cross-scene`) with the shipped default
-    model, trained on another room. The floor (half the views after refinement)
+    model, trained on another room, and beside it the training-free render map. The floor (half the views after
+    refinement)
     sits well below the measured figure so that a last-bit change of the CPU's arithmetic cannot flip it."""
     from gsvisloc_cli.weights import default_model, shipped_model
     from stages.artifacts import sha256_file
@@ -178,6 +179,10 @@ def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_def
     res = json.loads(r.stdout)
     assert res["model"] == str(default_model()) and "default model" in res["what"]
     assert res["final"]["num_queries"] == 19
+    # beside it the training-free render map from the .ply alone (measured: 63 % before refinement, 100 % after)
+    rm = res["render_map"]
+    assert rm["pnp"]["num_queries"] == 19 and rm["final"]["recall"]["5cm_5deg"] >= 0.5
+    assert "render map, refined" in r.stderr
 
 
 def test_shipped_model_scripts_orbit_eval_package(tiny_synth, tiny_model, tmp_path):

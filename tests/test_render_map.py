@@ -32,7 +32,7 @@ def test_render_map_schema_and_provenance(room_map, small_room):
         M = f["views/cam_from_world"][...]
         names = [n.decode() if isinstance(n, bytes) else n for n in f["views/names"][...]]
         assert json.loads(f.attrs["config"]) == cfg.to_json()
-        assert json.loads(f.attrs["inputs"])["views"]["count"] == 2
+        assert json.loads(f.attrs["inputs"])["cameras"]["count"] == 2
     gt = [ln.split()[0] for ln in (small_room / "gt_train.txt").read_text().splitlines() if ln.strip()]
     assert names == sorted(gt) and M.shape == (2, 3, 4)
     assert D.dtype == np.uint8 and D.shape == (len(X), 128) and X.shape == (len(X), 3) and len(X) > 100
@@ -162,3 +162,23 @@ def test_match_cli_takes_a_render_map_and_refuses_a_model(room_map, small_room, 
     r = runner.invoke(app, ["match", "--scene", str(path), "--queries", str(q), "--images", str(small_room / "images"),
                             "-o", str(tmp_path / "m2.h5"), "--model", str(tmp_path / "x.safetensors")])
     assert r.exit_code != 0 and "render map" in r.output
+
+
+def test_nearest_neighbour_blocks_give_the_same_matches(monkeypatch, rng):
+    """The nearest-neighbour search in blocks (the memory bound of a large map) finds what one block finds; a query
+    descriptor copied from view 2's points retrieves view 2 first and matches those points."""
+    n_views, per = 5, 60
+    m = {"descriptors": rng.integers(0, 256, (n_views * per, 128)).astype(np.uint8),
+         "points3D": rng.normal(size=(n_views * per, 3)).astype(np.float32),
+         "view_index": np.repeat(np.arange(n_views), per).astype(np.int32), "num_views": n_views}
+    index = render_map.MapIndex(m)
+    q = m["descriptors"][2 * per:3 * per].astype(np.float32) + rng.normal(0, 2, (per, 128))
+    cfg = render_map.RenderMatchConfig(retrieval=2)
+    one = render_map.match_features(index, q, cfg)
+    monkeypatch.setattr(render_map, "NN_BLOCK", 7 * len(index.D))  # 7 query rows a block
+    blocks = render_map.match_features(index, q, cfg)
+    for a, b in zip(one, blocks):
+        assert np.array_equal(a, b)
+    qi, mi, _, top = one
+    assert top[0] == 2 and len(qi) >= per * 0.9 and np.array_equal(mi[qi < per][:10] // per, np.full(10, 2))
+    assert np.array_equal(mi[:len(qi)][:per] % per, qi[:per])
