@@ -9,7 +9,9 @@ The threshold follows the precision of the matches unless given (``max_error=Non
 is placed to within a few network pixels, so the threshold is ``AUTO_NET_PX`` network pixels (6 for a model
 with a fine level, 8 = one coarse cell for a coarse-only model) times the query's resize factor (the larger of
 width and height), e.g. 12 px for a 640 x 480 photo matched at 320 x 240; matches without a network size
-(ground-truth or external ones) get ``DEFAULT_MAX_ERROR``.
+(ground-truth or external ones) get ``DEFAULT_MAX_ERROR``, and matches whose group carries a ``pixel_error``
+(the render map's SIFT matches, :mod:`stages.render_map`) get that. A failed query whose matches carry a ``reason``
+(too few features) reports it before its own.
 
 RANSAC draws at least ``min_num_trials`` = 1,000 samples before its confidence may stop it. With ~40 % inliers
 the 99.999 % confidence stops pycolmap's P3P after ~170 samples, and a network's matches hold many near-equal

@@ -122,7 +122,7 @@ def localize(scene: Path, model: Path | None, out: Path, localize_args: Sequence
              log: Callable[[str], None] = print, query_set: QuerySet | None = None) -> dict:
     """Localize a scene's queries (``query_set``, default queries_with_intrinsics.txt against gt_test.txt) with
     ``model``, or with the training-free render map of the scene folder's cameras when ``model`` is None; ->
-    {'pnp': metrics, 'guided': metrics (network, unless --no-guided), 'refined': metrics}."""
+    {'pnp': metrics, 'guided': metrics (unless --no-guided), 'refined': metrics}."""
     from .evaluate import EvalConfig, run as evaluate
 
     if query_set is None:

@@ -182,3 +182,15 @@ def test_nearest_neighbour_blocks_give_the_same_matches(monkeypatch, rng):
     qi, mi, _, top = one
     assert top[0] == 2 and len(qi) >= per * 0.9 and np.array_equal(mi[qi < per][:10] // per, np.full(10, 2))
     assert np.array_equal(mi[:len(qi)][:per] % per, qi[:per])
+
+
+def test_localize_map_flags_refuse_what_does_not_apply(small_room, tmp_path):
+    base = ["localize", "--scene", str(small_room), "--queries", str(small_room / "queries_with_intrinsics.txt"),
+            "--images", str(small_room / "images"), "-o", str(tmp_path / "o")]
+    r = runner.invoke(app, base + ["--map", "atlas"])
+    assert r.exit_code == 2 and "--map 'atlas'" in r.output and "network, render" in r.output
+    r = runner.invoke(app, base + ["--map", "render", "--model", str(tmp_path / "m.safetensors")])
+    assert r.exit_code == 2 and "uses no model" in r.output
+    r = runner.invoke(app, ["encode-scene", "--map", "render", str(small_room), "--map-views", "orbit",
+                            "--map-num-views", "0", "-o", str(tmp_path / "x.h5")])
+    assert r.exit_code != 0 and not (tmp_path / "x.h5").exists()
