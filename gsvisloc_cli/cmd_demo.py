@@ -54,7 +54,7 @@ def demo_cmd(
     if not quiet:
         t = Table(box=box.SIMPLE_HEAD, title=f"demo room, {res['scene']['queries']} held-out views: {title}", title_justify="left",
                   caption="before refine: PnP on the matches; guided: PnP on the matches made again around "
-                          "those poses (network only); render map: no network, no training (SIFT on 3DGS renders "
+                          "those poses; render map: no network, no training (SIFT on 3DGS renders "
                           "sampled in the room); after: GS-CPR, "
                           f"{refine_iterations} iterations; recall within each threshold",
                   caption_justify="left")
@@ -62,8 +62,9 @@ def demo_cmd(
             t.add_column(c, no_wrap=True)
         rows = (("before refine", res["pnp"]), ("guided", res["guided"]), ("after refine", res["final"]))
         if res["render_map"]:
-            rows += (("render map, pnp", res["render_map"]["pnp"]),
-                     ("render map, refined", res["render_map"]["final"]))
+            rm = res["render_map"]
+            rows += (("render map, pnp", rm["pnp"]), ("render map, guided", rm["guided"]),
+                     ("render map, refined", rm["final"]))
         for label, m in ((label, m) for label, m in rows if m is not None):
             r = m["recall"]
             t.add_row(label, f"{m['num_localized']}/{m['num_queries']}",

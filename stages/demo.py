@@ -140,6 +140,9 @@ def run(work: str | Path | None = None, model: str | Path | None = None, oracle:
                           scene_dir / "scene.ply", queries, scene_dir / "images", None, rout)
         rendered = {"pnp": evaluate.run(evaluate.EvalConfig(), rp["poses"], scene_dir / "gt_test.txt",
                                         rout / "metrics_pnp.json", scene_name="demo room (render map, pnp)"),
+                    "guided": None if "poses_guided" not in rp else evaluate.run(
+                        evaluate.EvalConfig(), rp["poses_guided"], scene_dir / "gt_test.txt",
+                        rout / "metrics_guided.json", scene_name="demo room (render map, guided pnp)"),
                     "final": evaluate.run(evaluate.EvalConfig(), rp.get("refined", rp["poses"]),
                                           scene_dir / "gt_test.txt", rout / "metrics.json",
                                           scene_name="demo room (render map)"),

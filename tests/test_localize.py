@@ -179,10 +179,11 @@ def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_def
     res = json.loads(r.stdout)
     assert res["model"] == str(default_model()) and "default model" in res["what"]
     assert res["final"]["num_queries"] == 19
-    # beside it the training-free render map from the .ply alone (measured: 63 % before refinement, 100 % after)
+    # beside it the training-free render map from the .ply alone (measured: 63 % first PnP, 74 % guided, 100 % after)
     rm = res["render_map"]
-    assert rm["pnp"]["num_queries"] == 19 and rm["final"]["recall"]["5cm_5deg"] >= 0.5
-    assert "render map, refined" in r.stderr
+    assert rm["pnp"]["num_queries"] == 19 and rm["guided"]["num_queries"] == 19
+    assert rm["final"]["recall"]["5cm_5deg"] >= 0.5
+    assert "render map, guided" in r.stderr and "render map, refined" in r.stderr
 
 
 def test_shipped_model_scripts_orbit_eval_package(tiny_synth, tiny_model, tmp_path):
