@@ -77,9 +77,7 @@ def _render_map(scene: Path, output: Path, views: str, num_views: int, extra_vie
 
     if model is not None:
         raise InputError("--map render uses no model: leave out --model")
-    cameras = None
-    if views not in render_map.VIEW_SOURCES:
-        views, cameras = "cameras", Path(views)
+    views, cameras = render_map.parse_views(views)
     cfg = render_map.RenderMapConfig(views=views, num_views=num_views, extra_views=extra_views, seed=seed)
     existed = output.exists()
     with progress_bar("rendering the map", enabled=not quiet) as update:

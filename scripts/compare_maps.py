@@ -82,17 +82,16 @@ def main() -> None:
                               {"seconds_map": build, "seconds_per_query": None})
         gt = load_gt(qs.gt)
         names = sorted(gt)
+        first = {label: read_results(out / "poses.h5") for label, (_, out) in runs.items()}
         for c in a.checkpoint:
             pick = _pooled(results[c.stem], results["render map"])
-            est_ref, est_pnp = {}, {}
+            est_ref, est_pnp, reasons = {}, {}, {}
             for q in names:
                 label = c.stem if pick.get(q) == "a" else "render map"
-                r = results[label].get(q)
+                r, r0 = results[label].get(q), first[label].get(q)
                 est_ref[q] = r["cam_from_world"] if r and r["success"] else None
-                r0 = read_results(runs[label][1] / "poses.h5").get(q)
                 est_pnp[q] = r0["cam_from_world"] if r0 and r0["success"] else None
-            reasons = {q: results[c.stem if pick.get(q) == "a" else "render map"].get(q, {}).get("reason", "")
-                       for q in names}
+                reasons[q] = r["reason"] if r else ""
             res[f"both ({c.stem})"] = {
                 "pnp": set_summary(evaluate(est_pnp, gt, names, EvalConfig()), qs.depth),
                 "refined": set_summary(evaluate(est_ref, gt, names, EvalConfig()), qs.depth, reasons),

@@ -147,7 +147,7 @@ def run(work: str | Path | None = None, model: str | Path | None = None, oracle:
                                           scene_dir / "gt_test.txt", rout / "metrics.json",
                                           scene_name="demo room (render map)"),
                     "run_dir": str(rout)}
-    return {"oracle": oracle, "render_map": rendered, "work": str(work), "run_dir": str(out), "pnp": before, "guided": guided, "final": after,
-            "metrics": str(out / "metrics.json"),
+    return {"oracle": oracle, "render_map": rendered, "work": str(work), "run_dir": str(out), "pnp": before,
+            "guided": guided, "final": after, "metrics": str(out / "metrics.json"),
             "plot": str(out / "cdf.png"), "model": None if oracle else str(model),
             "scene": {"gaussians": info["gaussians"], "queries": len(info["queries"])}}

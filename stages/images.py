@@ -82,6 +82,13 @@ def check_size(path: str | Path, width: int, height: int, camera, what: str = "i
     raise InputError(f"image is {width}x{height} but {what} says {camera.width}x{camera.height}{hint}", path)
 
 
+def read_query(path: str | Path, camera, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """:func:`read_rgb` of a query image, checked to have its camera's size."""
+    rgb = read_rgb(path, max_pixels)
+    check_size(path, rgb.shape[1], rgb.shape[0], camera)
+    return rgb
+
+
 def exif_focal_px(path: str | Path, width: int, height: int) -> float | None:
     """Focal length in pixels from EXIF as COLMAP computes it: FocalLengthIn35mmFilm / 35 * max(W, H),
     else FocalLength (mm) * FocalPlaneXResolution (px per unit). None when the file carries neither."""

@@ -203,9 +203,7 @@ def _render_map_matches(cfg: LocalizeConfig, scene, queries: dict, images, out: 
     """The render map (built once into OUT/render_map.h5) and the queries' matches against it."""
     from . import render_map
 
-    views, cameras = cfg.map_views, None
-    if views not in render_map.VIEW_SOURCES:
-        views, cameras = "cameras", Path(views)
+    views, cameras = render_map.parse_views(cfg.map_views)
     mcfg = render_map.RenderMapConfig(views=views, extra_views=cfg.map_extra_views)
     src, _ = render_map.scene_source(scene, cameras, views)
     p = {"scene_ply": src}

@@ -132,7 +132,7 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     from .devices import resolve_device
     from .encode_scene import load_features
     from .geometry import camera_to_text
-    from .images import check_size, read_rgb
+    from .images import read_query
     from .nets.weights import load_model
 
     output, images = Path(output), Path(images)
@@ -176,9 +176,8 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
         todo = [n for n in names if n not in writer.done]
         for done, name in enumerate(todo, 1):
             cam = queries[name]
-            rgb = read_rgb(images / name, config.max_image_pixels)
+            rgb = read_query(images / name, cam, config.max_image_pixels)
             h, w = rgb.shape[:2]
-            check_size(images / name, w, h, cam)
             x = _to_tensor(rgb, W, H, device)
             parts = []
             P = priors.get(name)

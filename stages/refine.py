@@ -161,7 +161,7 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
     from .artifacts import BatchWriter, file_input, id_algorithm, open_h5, read_meta, scene_digest
     from .gaussians import load_gaussians, resolve_scene_path
     from .geometry import camera_to_text, parse_camera, read_poses, read_queries
-    from .images import check_size, read_rgb
+    from .images import read_query
     from .matchers import get_matcher
     from .pnp import read_results, write_poses_txt
 
@@ -219,8 +219,7 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                            {**attrs, "reason": f"no initial pose ({reason})" if reason else "no initial pose"})
             else:
                 cam = parse_camera(cams[name])
-                rgb = read_rgb(images / name, config.max_image_pixels)
-                check_size(images / name, rgb.shape[1], rgb.shape[0], cam)
+                rgb = read_query(images / name, cam, config.max_image_pixels)
                 out = refine_query(g, rgb, cam, pose0, config, matcher)
                 alt = second.get(name) if begun == "poses" else None
                 if not any(out["record"]["iter_accepted"]) and alt is not None and \

@@ -311,6 +311,12 @@ def scene_source(scene: str | Path, cameras: str | Path | None, views: str) -> t
     return src, folder
 
 
+def parse_views(text: str) -> tuple[str, Path | None]:
+    """``--map-views``: a view source (auto, cameras, orbit, inside) -> (it, None); anything else is a scene folder
+    whose cameras are rendered -> ("cameras", the folder)."""
+    return (text, None) if text in VIEW_SOURCES else ("cameras", Path(text))
+
+
 def _has_cameras(folder: Path) -> bool:
     return any((folder / p).exists() for p in ("synth.json", "sparse/0", "transforms.json", "cameras.json"))
 
@@ -465,7 +471,7 @@ def match_run(cfg: RenderMatchConfig, render_map: str | Path, queries: dict, ima
     pose (:func:`guided_features`); a query with no prior pose is matched as without one (attribute ``guided``)."""
     from .artifacts import BatchWriter, file_input
     from .geometry import camera_to_text
-    from .images import check_size, read_rgb
+    from .images import read_query
     from .match import select_shard
     from .matchers.sift import SiftMatcher
 
@@ -489,9 +495,8 @@ def match_run(cfg: RenderMatchConfig, render_map: str | Path, queries: dict, ima
         todo = [n for n in names if n not in writer.done]
         for done, name in enumerate(todo, 1):
             cam = queries[name]
-            rgb = read_rgb(images / name, cfg.max_image_pixels)
+            rgb = read_query(images / name, cam, cfg.max_image_pixels)
             h, w = rgb.shape[:2]
-            check_size(images / name, w, h, cam)
             kp, desc, scale = query_features(rgb, cfg, sift)
             P = priors.get(name)
             if P is not None:
