@@ -5,6 +5,7 @@
     python3 scripts/bench.py train-step --scene DIR [--train-gaussians 80000] [--variant KEY=VALUE ...]
     python3 scripts/bench.py guided --scene DIR [--model CKPT]
     python3 scripts/bench.py render-map
+    python3 scripts/bench.py localize --scene DIR --model CKPT [--set other-path] [--baseline REV] [--variant K=V]
     python3 scripts/bench.py all
 
 Each case prints a markdown section with the machine, what was measured and whether the target holds.
@@ -312,6 +313,14 @@ def _bench_render_map(args) -> str:
     return bench_render_map(args)
 
 
+@case("localize")
+def _bench_localize(args) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_localize import bench_localize
+
+    return bench_localize(args)
+
+
 @case("train-step")
 def _bench_train_step(args) -> str:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -334,9 +343,13 @@ def main() -> None:
                          "KPConv stage, as `train` would)")
     ap.add_argument("--variant", action="append", metavar="KEY=VALUE[,KEY=VALUE]",
                     help="train-step case: also time the step with these settings (as `gsvisloc train --set` "
-                         "takes them); repeat for several")
+                         "takes them); localize case: also run with these LocalizeConfig fields; repeat for several")
+    ap.add_argument("--set", help="localize case: the scene's query set (other-path, same-path, query; default: the "
+                    "first it has)")
+    ap.add_argument("--baseline", metavar="REV", help="localize case: also run the chain of this git revision "
+                    "(a worktree), first, in the same run")
     args = ap.parse_args()
-    names = [n for n in sorted(CASES) if n not in ("train-step", "guided") or args.scene] if args.case == "all" else [args.case]
+    names = [n for n in sorted(CASES) if n not in ("train-step", "guided", "localize") or args.scene] if args.case == "all" else [args.case]
     print(f"Machine: {machine()}; {time.strftime('%Y-%m-%d')}\n")
     for name in names:
         print(CASES[name](args) + "\n")

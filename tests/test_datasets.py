@@ -317,3 +317,20 @@ def test_protocols_end_to_end(mini_layouts, tmp_path):
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / "protocol_cross.py"), "--out", str(tmp_path / "bad"),
                         "--train", str(sv), "--val", str(cam), "--test", str(sv)], capture_output=True, text=True)
     assert p.returncode == 2 and "must not be trained on" in p.stderr
+
+
+def test_the_dataset_readers_do_not_import_scene_assembly():
+    """Data flows one way: the readers (stages.datasets) sit below scene assembly (stages.data.scenes), which
+    imports them; importing every reader alone must not load stages.data."""
+    import subprocess
+    import sys
+
+    mods = ["stages.datasets", "stages.datasets.inria", "stages.datasets.splatfacto", "stages.datasets.views"]
+    code = ("import sys\n" + "".join(f"import {m}\n" for m in mods)
+            + "print(sorted(m for m in sys.modules if m.startswith('stages.data.') or m == 'stages.data'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+    # and scene assembly still reads INRIA folders through them
+    out = subprocess.run([sys.executable, "-c", "import stages.data.scenes as s, stages.datasets.views as v; "
+                          "print(s.View is v.View)"], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "True"

@@ -18,16 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..datasets.views import View
 from ..errors import InputError
-
-
-@dataclass
-class View:
-    name: str                  # relative to the scene's image folder
-    image_path: Path
-    camera: "pycolmap.Camera"
-    cam_from_world: np.ndarray  # (3, 4) float64
-    depth_path: Path | None = None  # expected z-depth at the original resolution (float32 .npy)
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Adapters for the paper's benchmarks, reading each dataset as users download it.
 
-Each adapter returns train and test :class:`~stages.data.scenes.View` lists (cam_from_world poses, pycolmap
+Each adapter returns train and test :class:`~stages.datasets.views.View` lists (cam_from_world poses, pycolmap
 cameras at the image files' own resolution) and :func:`write_layout` turns them into a gsvisloc scene folder:
 ``images/`` (links to the originals), ``sparse/0`` (training views, COLMAP text, the input layout of INRIA
 3DGS training), ``sparse_test/0``, ``queries_with_intrinsics.txt``, ``gt_{train,test}.txt`` and

@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..data.scenes import View
+from .views import View
 from ..errors import InputError
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.scenes import View
+from .views import View
 from ..errors import InputError
 from .layout import Adapted
 

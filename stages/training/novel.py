@@ -159,7 +159,7 @@ def novel_views(cfg, s, si: int, folder: Path, depth_of, log=lambda m: None) -> 
 
 
 def _views(folder: Path, rows: list[dict]) -> list:
-    from ..data.scenes import View
+    from ..datasets.views import View
     from ..geometry import parse_camera
 
     return [View(v["name"], folder / v["name"], parse_camera(v["camera"]), np.asarray(v["cam_from_world"]),
