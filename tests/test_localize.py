@@ -229,7 +229,7 @@ def test_shipped_model_scripts_orbit_eval_package(tiny_synth, tiny_model, tmp_pa
 
 
 def test_heldout_loss_is_chance_for_a_model_that_scores_every_pair_alike(tiny_synth, tiny_model, tmp_path):
-    """scripts/heldout_loss.py: with the coarse projections zeroed every (cell, point) pair scores alike, so the
+    """scripts/research/heldout_loss.py: with the coarse projections zeroed every (cell, point) pair scores alike, so the
     dual-softmax is uniform and the loss must equal log(cells) + log(points); the random model's loss differs."""
     import subprocess
     import sys
@@ -243,7 +243,7 @@ def test_heldout_loss_is_chance_for_a_model_that_scores_every_pair_alike(tiny_sy
             lin.weight.zero_()
             lin.bias.zero_()
     flat = save_model(net, tmp_path / "flat.safetensors")
-    script = Path(__file__).resolve().parents[1] / "scripts" / "heldout_loss.py"
+    script = Path(__file__).resolve().parents[1] / "scripts" / "research" / "heldout_loss.py"
     got = {}
     for tag, model in (("flat", flat), ("random", tiny_model)):
         r = subprocess.run([sys.executable, str(script), str(model), "--scenes", str(tiny_synth), "--views", "2",

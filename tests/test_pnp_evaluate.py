@@ -181,13 +181,13 @@ def test_gt_from_transforms_json():
 
 
 def test_pnp_anatomy_script_measures_matches_against_truth(tmp_path, rng):
-    """scripts/pnp_anatomy.py on matches whose errors are known: 60 % within 1 px, 40 % 20-40 px off; half the
+    """scripts/research/pnp_anatomy.py on matches whose errors are known: 60 % within 1 px, 40 % 20-40 px off; half the
     correct ones scored above and half below the wrong ones (an AUC of exactly 0.5); a fourth query PnP cannot
     pose. The shares, the AUC, the threshold pnp recorded and the oracle PnP follow from that construction."""
     import importlib.util
     from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location("pnp_anatomy", Path(__file__).resolve().parents[1] / "scripts" / "pnp_anatomy.py")
+    spec = importlib.util.spec_from_file_location("pnp_anatomy", Path(__file__).resolve().parents[1] / "scripts" / "research" / "pnp_anatomy.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     pos, neg = rng.normal(1, 1, 50), rng.normal(0, 1, 70)

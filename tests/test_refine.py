@@ -74,12 +74,12 @@ def test_lift_drops_keypoints_on_a_depth_edge_when_told():
 
 
 def test_refine_basin_script_moves_poses_by_exactly_the_error_asked(tmp_path):
-    """scripts/refine_basin.py's start poses: the centre moved by T and the orientation turned by R, as
+    """scripts/research/refine_basin.py's start poses: the centre moved by T and the orientation turned by R, as
     ``evaluate`` measures them; its option parsing refuses what it cannot use."""
     import importlib.util
     from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location("refine_basin", Path(__file__).resolve().parents[1] / "scripts" / "refine_basin.py")
+    spec = importlib.util.spec_from_file_location("refine_basin", Path(__file__).resolve().parents[1] / "scripts" / "research" / "refine_basin.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     rng = np.random.default_rng(3)

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Does matching again around the PnP pose (guided matching) make the network's poses more accurate?
 
-    python3 scripts/guided_probe.py RUN/last.safetensors --scene room111 [--json out.json]
+    python3 scripts/research/guided_probe.py RUN/last.safetensors --scene room111 [--json out.json]
 
 A measurement, no training. For every test view of the scene: the network's matches (mutual nearest neighbours
 at the model's theta_c), PnP at the auto threshold and the visibility re-solves (as ``localize`` does before
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def best_near(cell_J, j_J, score_LS, wc: int, hc: int, r: int):

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """What holds a PnP pose back: a localize output's matches and PnP poses measured against the ground truth.
 
-    python3 scripts/pnp_anatomy.py RUN_OUT --gt SCENE/gt_test.txt [--correct-px 8] [--score-cuts 0.1,0.25]
+    python3 scripts/research/pnp_anatomy.py RUN_OUT --gt SCENE/gt_test.txt [--correct-px 8] [--score-cuts 0.1,0.25]
                                    [--json out.json]
 
 RUN_OUT is a folder with ``matches.h5`` and ``poses.h5`` (``gsvisloc localize -o RUN_OUT``, or a learning curve's
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 BINS = (0, 2, 4, 8, 16, 32, 64, np.inf)
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """What the learned matcher gets right, level by level, on a scene's held-out views (no refinement).
 
-    python3 scripts/diagnose_matcher.py RUN/last.safetensors --scene room101 [--views 10] [--json out.json]
+    python3 scripts/research/diagnose_matcher.py RUN/last.safetensors --scene room101 [--views 10] [--json out.json]
 
 For each test view (evenly spaced, at most --views), with the ground-truth pose and a depth render:
 - the visible scene points and the number of coarse cells they fall in (several points to a cell compete for it);
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def run() -> None:

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """How well a model matches on scenes it did not train on, before any pose: its coarse loss on their test views.
 
-    python3 scripts/heldout_loss.py MODEL.safetensors --scenes S1 S2 ... [--views 10] [--json out.json]
+    python3 scripts/research/heldout_loss.py MODEL.safetensors --scenes S1 S2 ... [--views 10] [--json out.json]
 
 For each scene (a synth output or any scene folder with test views and depth, or depth rendered from its 3DGS),
 the scene encoded as in inference (its first subsample, seed 0), each of up to --views evenly spaced test views
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def scene_loss(net, scene_dir: Path, views: int, cache: Path) -> dict:

@@ -2,7 +2,7 @@
 """How far GS-CPR (``gsvisloc refine``) brings a pose back: each held-out view's true pose moved by a known
 error, refined, and scored, for one or more refine settings side by side.
 
-    python3 scripts/refine_basin.py SCENE_DIR --out DIR [--errors 0.05:2,0.10:4] [--set max_depth_spread=0,0.02]
+    python3 scripts/research/refine_basin.py SCENE_DIR --out DIR [--errors 0.05:2,0.10:4] [--set max_depth_spread=0,0.02]
 
 SCENE_DIR is a scene as ``scripts/user_scene.py`` writes it (``scene.ply``, ``images/``,
 ``queries_with_intrinsics.txt``, ``gt_test.txt``). Each ``--errors`` item ``T:R`` moves every true pose by T
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def perturb(cam_from_world_34: np.ndarray, shift: float, deg: float, rng: np.random.Generator) -> np.ndarray:
