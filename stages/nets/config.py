@@ -103,21 +103,16 @@ class ModelConfig:
         return replace(self, **changes)
 
 
-# the current matcher design (issue 13, EXPERIMENTS.md): real-Gaussian anchors, anchor-aware fine queries,
-# centred fine windows, a Fourier 3D positional encoding (dustbins were tried: they slowed learning, so are off)
+# the current matcher design: real-Gaussian anchors, anchor-aware fine queries, centred fine windows, a Fourier 3D
+# positional encoding (EXPERIMENTS.md, H-D13; dustbins are off: H-DB)
 DESIGN = dict(anchor="gaussian", fine_query="anchor", window_origin="centre", pe_bands=6)
 
 PRESETS = {
     # the paper's numbers (section 4, implementation details)
     "paper": ModelConfig(**DESIGN),
-    # sized for a 2-core CPU: a smaller backbone (convformer_s18: 0.09 s vs 0.74 s for b36 at 480x480 here), half
-    # the widths, 80K instead of 100K Gaussians (20K and 40K were behind: the first KPConv stage, which the fine
-    # query reads, sees the scene finer; EXPERIMENTS.md, H-G and G80) and a quarter of the scene tokens, 1 instead
-    # of 4 (self, cross) pairs (2 were behind at equal wall time: EXPERIMENTS.md, H3), linear attention, queries at
-    # 320 x 240 (4:3 like most photos) instead of 480 x 480, an 8-wide fine window (centred: it reaches half of each
-    # neighbour cell; the paper's odd 5 cannot be), read out near the heatmap's peak (EXPERIMENTS.md), and theta_c =
-    # 0 (every mutual nearest neighbour goes to RANSAC: within 30 CPU-minutes the confidences of correct matches
-    # stay near 1e-3, so the paper's 0.3 would keep none; EXPERIMENTS.md)
+    # sized for a 2-core CPU: convformer_s18 (0.09 s against 0.74 s for b36 at 480x480 here), half the widths, 80K
+    # Gaussians, one linear-attention pair, 320 x 240 queries, a centred 8-wide fine window read near its peak and
+    # theta_c = 0 (why each: docs/network.md; EXPERIMENTS.md, G80, H3, H-PK, H-TC)
     "cpu": ModelConfig(name="cpu", backbone="convformer_s18", image_width=320, image_height=240, coarse_dim=256, fine_dim=64, num_gaussians=80_000,
                        kp_dims=(64, 128, 256), kp_groups=16, num_points=2048, max_neighbors=(24, 24, 24),
                        attn_heads=8, attn_pairs=1, attn_backend="linear", fine_heads=4, window=8, threshold=0.0,

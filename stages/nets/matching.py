@@ -94,7 +94,7 @@ def window_coords(window: int, device=None) -> torch.Tensor:
 def near_peak(heat_MK: torch.Tensor, window: int) -> torch.Tensor:
     """The heatmaps (M, w*w, rows y) kept on the 3 x 3 fine pixels around each one's maximum and renormalised:
     their expectation is a local one, not pulled towards the window's centre by mass elsewhere (the model
-    setting ``fine_readout = "peak"``; EXPERIMENTS.md)."""
+    setting ``fine_readout = "peak"``; EXPERIMENTS.md, H-PK)."""
     k = heat_MK.argmax(-1)
     g = torch.arange(window, device=heat_MK.device)
     near = ((g[None, :] - (k % window)[:, None]).abs() <= 1)[:, None, :] & \

@@ -206,7 +206,7 @@ def build_adaptive_pyramid(points_N3: np.ndarray, num_stages: int, final_count: 
     point: half the edge of its stage-1 leaf, as the uniform pyramid's stage-0 voxel is half of stage 1's).
 
     A uniform grid spends its points on space: on an object before a large backdrop most points land on the
-    backdrop (EXPERIMENTS.md: 38 of 2,048 on the object, whose 18 densest points held half the Gaussians).
+    backdrop (EXPERIMENTS.md, H-AL).
     Here a region gets points in proportion to its Gaussians; a point's neighbourhood scales with its leaf.
     A stage-(s+1) point pools stage s within half its own radius (the uniform pyramid's radius of stage s).
     """

@@ -15,7 +15,7 @@ INFERENCE_ONLY = ("threshold", "image_width", "image_height", "fine_readout")
 # kernels mean the same under either layout, and the voxel sizes follow the point count): ``--init-from CKPT``
 # fine-tunes a model trained with one under another; ``--init-from auto`` takes the shipped start of the run's own
 # layout (the shipped grid model fine-tuned under the adaptive layout was behind the grid on a room), whatever its
-# point count (the object start, trained at 2,048 points, was a good start of 1,024-point runs; EXPERIMENTS.md)
+# point count (the object start, trained at 2,048 points, was a good start of 1,024-point runs; EXPERIMENTS.md, H-N)
 LAYOUT = ("point_layout",)
 SAMPLING = ("num_points", "num_gaussians")  # how many scene points and Gaussians
 # settings of how the coarse scores are scaled, not of any weight: a run fine-tunes from a model trained under

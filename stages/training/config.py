@@ -7,29 +7,16 @@ from ..errors import InputError
 
 MODES = ("single", "multi", "cross")
 
-# The training recipe of each preset (issue 13, EXPERIMENTS.md). ``cpu`` is the recipe chosen from the runs there, for
-# 2 CPU cores: batch 4 at 256 x 192 for a room, 320 x 240 for an object (IMAGE_SIZES), Adam 1e-3 (3e-4 learnt much
-# less in 30 minutes) with warm-up and cosine decay over the run's --minutes (or epochs), soft neighbour targets of
-# sigma 2 px (4 was behind on a room and the orbit object at equal steps), the fine level trained by a cross-entropy
-# on its heatmap (F1: PnP ahead of LoFTR's loss on the same views; geometric augmentation and dustbin
-# negatives exist; neither was shown to pay within 30 minutes, dustbins measurably slowed learning:
-# EXPERIMENTS.md); 30 % of the fine level's training windows moved to a neighbour cell whose window holds the point
-# (H-FR: one-cell-off matches 2.2 / 2.9 px from the truth against 3.3 / 5.4 px on two rooms, PnP ahead at equal steps,
-# no step cost; level on an object); a run is meant to be bounded by --minutes. ``paper`` is the paper's GPU setting
-# (section 4): batch 1, Adam 1e-4, constant, 100 epochs, colour jitter only, LoFTR's fine loss.
+# The training recipe of each preset. ``cpu``: 2 CPU cores, a run bounded by --minutes (why each value: EXPERIMENTS.md's
+# summary; H-ADAM, H-SG, F1, H-FR). ``paper``: the paper's GPU setting (section 4).
 RECIPES = {
     "cpu": dict(epochs=1000, lr=1e-3, batch_size=4, schedule="cosine", warmup_steps=20, augment=0.0, fine_target="ce",
                 soft_sigma=2.0, fine_jitter=0.3, fine_jitter_reach=True),
     "paper": dict(epochs=100, lr=1e-4, batch_size=1, schedule="constant", warmup_steps=0, augment=0.0,
                   fine_target="l2", freeze_scene_stage0=False),
 }
-# The cpu recipe's training resolution by the run's point layout (the model records it, and localize queries at it):
-# a room (the grid) trains at 256 x 192, where at 320 x 240 a last-stage point's voxel covers more coarse cells that
-# look alike. At 30 minutes, 256 x 192 against 320 x 240 before refinement: room109 (close-ups) 63 % on each of two
-# seeds against 42-47 %, room108 100 % / 1.9 cm against 100 % / 2.2 cm, and ahead at 15 minutes on both, at 0.76x
-# the time per step (bench.py train-step; EXPERIMENTS.md, "H-I" and "2026-12-21"). An object (the adaptive layout)
-# keeps 320 x 240: on obj105 256 x 192 was ahead at 30 minutes (95 against 84 %), behind at 15 (11 against 42 %) and
-# no faster a step, so not shown to pay.
+# The cpu recipe's training resolution by the run's point layout (the model records it, and localize queries at
+# it): rooms (the grid) at 256 x 192, objects (adaptive) at 320 x 240 (EXPERIMENTS.md, H-I).
 IMAGE_SIZES = {"cpu": {"grid": (256, 192), "adaptive": (320, 240)}}
 
 
@@ -48,12 +35,8 @@ def portrait_majority(portrait: int, landscape: int) -> bool:
     return portrait > landscape
 
 
-# The cpu recipe's first KPConv stage is frozen when a run fine-tunes (freeze_scene_stage0 None, auto): level with
-# training it at equal steps on room104, ahead on room105, 0.81x the time per step (EXPERIMENTS.md); from random
-# weights it trains.
-# A run that starts from trained weights (``--init-from``) takes the recipe's rate too: fine-tuning a model of the
-# current design at 1e-3 was ahead of 3e-4 (room101, EXPERIMENTS.md; 3e-4 was better only for the model of the
-# first design shipped before)
+# The cpu recipe's first KPConv stage is frozen when a run fine-tunes (freeze_scene_stage0 None: auto; H-FZ), and a
+# run from trained weights (--init-from) takes the recipe's rate too (H-FT).
 
 # What a checkpoint written before a field existed was trained with (from_json fills these in, so that an old
 # run's trajectory and a resumed old run stay what they were).

@@ -2,10 +2,8 @@
 
 A uniform grid spends its points on space; where the Gaussians crowd into a small part of it (an orbit around
 one object, with a backdrop and a ground disk around it) almost none of the last stage's points lie on what the
-views show, and the coarse level does not start (EXPERIMENTS.md: on the orbit object half of the Gaussians lie
-nearest to 18 of the 2,048 grid points, and from random weights the adaptive layout reached 27.5 cm where the
-grid stayed at 280 cm). In a room the two layouts place the points alike and the grid, with the shipped start,
-was ahead.
+views show, and the coarse level does not start (EXPERIMENTS.md, H-AL). In a room the two layouts place the
+points alike and the grid, with the shipped start, was ahead (H-AL on a room).
 
 So the run measures, for each training scene as the encoder gets it (opacity-filtered, subsampled to the
 model's N_G Gaussians), the share of a uniform grid's occupied cells (sized for the model's ``num_points``)
@@ -21,12 +19,8 @@ import numpy as np
 CONCENTRATED = 0.05  # share of occupied grid cells holding half the Gaussians, under which a scene is "concentrated"
 
 
-# the scene points of a run that takes the adaptive layout by this measurement (the cpu preset's 2,048 otherwise):
-# on the orbit objects 2,048 adaptive points put 2.9 visible points in each coarse cell they fall in (1.4 in a room
-# under the grid), and a mutual nearest neighbour keeps one of them; 1,024 (1.8 per cell) put 49 % of the matches
-# in their exact cell instead of 38 % and gave, before refinement at 30 minutes, obj103 2.8 cm / 68 % instead of
-# 9.2 cm / 16 % and obj104 1.3 cm / 100 % instead of 2.9 cm / 74 %, at 0.8-0.9x the time per step (EXPERIMENTS.md,
-# "H-N")
+# the scene points of a run that takes the adaptive layout by this measurement (the cpu preset's 2,048 otherwise;
+# fewer crowd each coarse cell less: EXPERIMENTS.md, H-N)
 ADAPTIVE_POINTS = 1024
 
 
