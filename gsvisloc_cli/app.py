@@ -80,10 +80,10 @@ MaxPixelsOpt = typer.Option(100_000_000, "--max-image-pixels", help="Refuse quer
                                                                     "this (checked before decoding; 0: no limit).")
 SceneSamplesOpt = typer.Option(4, "--scene-samples", min=1, help="Subsamples of the scene encoded and matched, their "
                                "matches pooled into one PnP (1: the paper's single encoding; each one more costs an "
-                               "encoding and a match per query; README). A scene_feats.h5 keeps the samples it has.")
+                               "encoding and a match per query; docs/network.md). A scene_feats.h5 keeps the samples it has.")
 ThresholdOpt = typer.Option(None, "--threshold", help="Coarse confidence threshold (default: the model's; 0 for the "
                             "cpu preset, every mutual nearest neighbour, which PnP needs). 0.05 keeps the most "
-                            "confident matches, 80-92 % of them correct on 30-minute models (README).")
+                            "confident matches, 80-92 % of them correct on 30-minute models (docs/network.md).")
 
 
 def _fail(command: str, message: str, code: int) -> None:

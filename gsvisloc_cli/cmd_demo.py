@@ -17,7 +17,7 @@ def demo_cmd(
                                                              "(default: ~/.cache/gsvisloc/demo)."),
     unseen: bool = typer.Option(False, "--unseen", "--cross-scene",
                                 help="Use the shipped default model instead of the room's own: it was trained on "
-                                     "another room (README, The shipped models) and never saw this one, so this "
+                                     "another room (docs/training.md, The shipped models) and never saw this one, so this "
                                      "is a zero-shot figure (scripts/eval_unseen.py measures more scenes); the "
                                      "training-free render map's figures are printed beside it."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model checkpoint (default: the demo room's "

@@ -78,7 +78,7 @@ def train_cmd(
                                        "its scenes: where half the Gaussians lie in under 5 % of a uniform "
                                        "grid's cells in every scene (an object-centric scene) it takes the "
                                        "adaptive layout, else the grid; it says which. Each start was measured "
-                                       "ahead of random weights on scenes of its kind (README, EXPERIMENTS.md). "
+                                       "ahead of random weights on scenes of its kind (EXPERIMENTS.md, H-SS, H-OS). "
                                        "With the cpu recipe a new run from trained weights (a KPConv encoder) "
                                        "does not train the encoder's first stage (--set "
                                        "freeze_scene_stage0=false trains it)."),

@@ -152,8 +152,9 @@ def test_a_missing_shipped_model_is_a_clear_error(monkeypatch, small_room, tmp_p
 @pytest.mark.slow
 def test_demo_localizes_its_held_out_views_with_the_rooms_model_and_with_the_default_one(demo_work):
     """`gsvisloc demo` runs the network chain with the demo room's single-scene model on the room's 19 held-out
-    mapping views (README: Measured results); `--unseen` (also spelled `--cross-scene`) with the shipped default
-    model, trained on another room, and beside it the training-free render map. The floor (half the views after
+    mapping views (README, "Run the demo"; older figures: EXPERIMENTS.md, Appendix A); `--unseen` (also spelled
+    `--cross-scene`) with the shipped default model, trained on another room, and beside it the training-free
+    render map. The floor (half the views after
     refinement)
     sits well below the measured figure so that a last-bit change of the CPU's arithmetic cannot flip it."""
     from gsvisloc_cli.weights import default_model, shipped_model

@@ -1,4 +1,4 @@
-"""The shipped models in this folder (README "The shipped model"), each NAME.safetensors + NAME.json:
+"""The shipped models in this folder (docs/training.md, "The shipped models"), each NAME.safetensors + NAME.json:
 
 - ``default``: a single-scene model of the dev room (``scripts/default_model.sh``), the default ``--model`` of every
   command and the start of a ``train`` run under the grid layout (``--init-from auto``);
