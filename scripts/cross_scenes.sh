@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The synthetic scene set of the shipped cross-scene model (README "The shipped model"); deterministic.
+# The synthetic scene set of the shipped cross-scene model (docs/training.md, "Several scenes, cross-scene, DDP"); deterministic.
 #
 #   bash scripts/cross_scenes.sh DIR [JOBS]
 #

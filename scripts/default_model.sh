@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The shipped default model (gsvisloc_cli/weights/default.*), as the README says: a single-scene model of the
+# The shipped default model (gsvisloc_cli/weights/default.*), as docs/training.md says: a single-scene model of the
 # dev room (synth seed 7, given as scene.ply + sparse/0 + images, every 8th view held out), trained by the
 # default recipe from random weights (--init-from none: it cannot start from itself) for MINUTES (default 30),
 # packaged under the name `default` with the near-peak read-out: the start of every `gsvisloc train` run

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# The demo room's single-scene model (gsvisloc_cli/weights/demo_room.*), made as the README says:
+# The demo room's single-scene model (gsvisloc_cli/weights/demo_room.*), made as docs/training.md says:
 # the demo room (synth seed 0, 100K Gaussians) with 150 mapping views on its training path, given as a user
 # has it (scene.ply + sparse/0 + images), trained by the default recipe from random weights (--init-from none,
-# as the shipped one was) for 30 minutes; the demo's 10
-# test views lie on another path and are seen neither in training nor in its validation (every 8th mapping view).
+# as the shipped one was) for 30 minutes. The demo's queries are the 19 mapping views training holds out (every
+# 8th by name): never trained on, only its per-epoch validation figure was logged on them (stages/demo.py).
 #   bash scripts/demo_model.sh WORK_DIR [MINUTES]
 set -euo pipefail
 work=${1:?usage: demo_model.sh WORK_DIR [MINUTES]}

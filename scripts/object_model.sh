@@ -4,8 +4,8 @@
 # default recipe from random weights for MINUTES (default 30). The recipe takes the adaptive point layout there
 # by itself, with its 1,024 scene points (half its Gaussians lie in 0.4 % of a uniform grid's cells;
 # stages/training/layout.py), so the model is an adaptive-layout one: the start of every new `gsvisloc train` run whose scene takes that layout
-# (--init-from auto tries the default room model, then this one). Not obj103, the object the README's figures
-# come from.
+# (--init-from auto tries the default room model, then this one). Not obj103, the object of EXPERIMENTS.md's
+# figures.
 #   bash scripts/object_model.sh WORK_DIR [MINUTES]
 set -euo pipefail
 work=${1:?usage: object_model.sh WORK_DIR [MINUTES]}

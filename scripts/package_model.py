@@ -2,11 +2,11 @@
 """Package a training checkpoint as the shipped model (gsvisloc_cli/weights/default.{safetensors,json}).
 
     python3 scripts/package_model.py runs/cross/run/last.safetensors --threshold 0 \
-        --note "cross-scene, 26 synth scenes (scripts/cross_scenes.sh), see README"
+        --note "cross-scene, 26 synth scenes (scripts/cross_scenes.sh), see docs/training.md"
 
 Copies the weights unchanged (so the model_id, the sha256 of the weights file, is the checkpoint's) and writes
 the JSON with the model config, the coarse threshold θc to ship (chosen on validation scenes, never on the
-scenes the README's figures come from), the training record (config, steps, minutes) and --note (what it
+scenes the published figures come from), the training record (config, steps, minutes) and --note (what it
 was trained on). Without --out it writes into the package's weights folder.
 """
 from __future__ import annotations
