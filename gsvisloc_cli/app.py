@@ -78,7 +78,7 @@ def query_set(query, queries, images, camera, max_image_pixels: int, quiet: bool
 
 MaxPixelsOpt = typer.Option(100_000_000, "--max-image-pixels", help="Refuse query images with more pixels than "
                                                                     "this (checked before decoding; 0: no limit).")
-SceneSamplesOpt = typer.Option(4, "--scene-samples", min=1, help="Subsamples of the scene encoded and matched, their "
+SceneSamplesOpt = typer.Option(2, "--scene-samples", min=1, help="Subsamples of the scene encoded and matched, their "
                                "matches pooled into one PnP (1: the paper's single encoding; each one more costs an "
                                "encoding and a match per query; docs/network.md). A scene_feats.h5 keeps the samples it has.")
 ThresholdOpt = typer.Option(None, "--threshold", help="Coarse confidence threshold (default: the model's; 0 for the "

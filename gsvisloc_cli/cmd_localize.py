@@ -35,7 +35,7 @@ def localize_cmd(
     visibility_passes: int = typer.Option(2, help="PnP solved again this many times on the matches whose scene "
                                           "point the 3DGS shows at the latest pose (see pnp --scene; 0: PnP on "
                                           "every match)."),
-    retry_samples: int = typer.Option(8, help="A second hypothesis for the views refinement cannot verify: match "
+    retry_samples: int = typer.Option(4, help="A second hypothesis for the views refinement cannot verify: match "
                                       "them again against the scene encoded as this many subsamples, solve and "
                                       "refine; kept where refinement accepts it (0: no retry). A view still "
                                       "unverified keeps its pose and says why."),
@@ -93,7 +93,9 @@ def localize_cmd(
                          shard=match.parse_shard(shard), overwrite=overwrite, viz_dir=viz, oracle_gt=oracle_gt)
     final = paths.get("refined", paths["poses"])
     res, first = pnp.read_results(final), pnp.read_results(paths["poses"])
+    timing = localize.read_timing(paths["timing"])
     summary = {"poses_txt": str(paths["poses_txt"]), "artifacts": {k: str(v) for k, v in paths.items()},
+               "timing": timing,
                "queries": {n: {"success": r["success"], "reason": r["reason"], "retry": r["retry"],
                                "pnp_inliers": first[n]["num_inliers"],
                                "refine_inliers": r["num_inliers"] if "refined" in paths else None}
@@ -126,6 +128,9 @@ def localize_cmd(
                 row.append(f"{q['t_cm']:.2f} cm / {q['r_deg']:.2f}°")
             t.add_row(*row)
         err.print(t)
+        err.print(f"{timing['queries']} queries in {timing['total_s']:.1f} s: {timing['per_query_s']:.2f} s a query"
+                  + (f", after the scene's one-off preparation ({timing['preparation_s']:.1f} s)"
+                     if timing["preparation_s"] >= 0.05 else ""), soft_wrap=True)
         if gt is not None:
             for k, mm in summary["metrics"].items():
                 err.print(f"{k}: median {mm['median_t_cm']} cm / {mm['median_r_deg']}°, "

@@ -32,7 +32,7 @@ def encode_scene_cmd(
     map_extra_views: int = typer.Option(300, "--map-extra-views", min=0, help="--map render: sampled views added "
                                         "to the cameras' (views where no photo was taken)."),
     seed: int = typer.Option(0, help="Seed of the (first) subsample to the model's number of Gaussians."),
-    samples: int = typer.Option(4, "--samples", min=1, help="Subsamples encoded (seeds SEED, SEED+1, ...); match "
+    samples: int = typer.Option(2, "--samples", min=1, help="Subsamples encoded (seeds SEED, SEED+1, ...); match "
                                 "pools its matches over them (1 when the scene has no more Gaussians than the model "
                                 "takes)."),
     device: str = DeviceOpt, overwrite: bool = OverwriteOpt, json_out: bool = JsonOpt, quiet: bool = QuietOpt,

@@ -26,9 +26,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # the artifact each stage call writes (its output file's stem, shard suffix removed) -> the row's label
 LABELS = {"scene": "prep-gs", "scene_feats": "encode-scene", "render_map": "render map build",
           "matches": "match", "poses": "pnp", "matches_guided": "guided match", "poses_guided": "guided pnp",
-          "refined": "refine", "scene_feats_retry": "retry", "matches_retry": "retry", "poses_retry": "retry",
-          "refined_retry": "retry"}
-PREP = ("prep-gs", "encode-scene", "render map build")
+          "refined": "refine", "scene_feats_retry": "retry encode-scene", "matches_retry": "retry",
+          "poses_retry": "retry", "refined_retry": "retry"}
+PREP = ("prep-gs", "encode-scene", "retry encode-scene", "render map build")  # once a scene
 
 
 def _parse_value(v: str):
@@ -94,6 +94,7 @@ def driver(tree: str, scene: str, model: str, queries: str, out: str, variant_js
         print(json.dumps({"error": f"this tree's LocalizeConfig has no {', '.join(unknown)}"}))
         return
     cfg = localize.LocalizeConfig(**variant)
+    _warm_up()
     qs = read_queries(queries)
     t = time.perf_counter()
     localize.run(cfg, Path(scene) if cfg.map == "render" else Path(scene) / "scene.ply", qs, Path(scene) / "images",
@@ -101,6 +102,18 @@ def driver(tree: str, scene: str, model: str, queries: str, out: str, variant_js
     wall = time.perf_counter() - t
     print(json.dumps({"calls": calls, "wall": wall, "queries": len(qs),
                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def _warm_up() -> None:
+    """Load (or compile, in a fresh worktree) the rasterizer's numba kernels before anything is timed."""
+    import numpy as np
+
+    from stages.gaussians.random import random_gaussians
+    from stages.geometry import parse_camera
+    from stages.raster import render
+
+    render(random_gaussians(64, 1, seed=0), parse_camera("PINHOLE 32 24 30 30 16 12"),
+           np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]]))
 
 
 def _run_one(tree: Path, scene: Path, model: str, qset, out: Path, variant: dict) -> dict:

@@ -9,8 +9,7 @@ A scene with more Gaussians than the model takes is encoded as ``samples`` subsa
 ``seed + 1``, ...), stored one after the other in the same datasets: attribute ``sample_sizes (K,)`` says how
 many rows each has, and the frame (``pe_centre (K, 3)``, ``pe_extent (K,)``) and the voxel sizes and radii
 (``(K, L)``) are per sample. ``match`` matches a query against each and pools the matches into one PnP
-(EXPERIMENTS.md: four samples against one, 19 held-out views of four rooms, PnP median 1.9 / 3.3 / 3.4 / 17.7 cm
-against 2.3 / 7.6 / 5.8 / 22.7 cm). Files written before this had one sample and the frame as ``(3,)`` and a
+(EXPERIMENTS.md, H-PS: pooled samples are ahead of one; H-S2: two level with four, at half the cost a query). Files written before this had one sample and the frame as ``(3,)`` and a
 scalar; they are read as one sample.
 """
 from __future__ import annotations
@@ -27,7 +26,7 @@ from .errors import InputError
 @dataclass(frozen=True)
 class EncodeConfig:
     seed: int = 0          # the subsample to the model's num_gaussians (the first of them)
-    samples: int = 4       # subsamples encoded (one when the scene has no more Gaussians than the model takes)
+    samples: int = 2       # subsamples encoded (one when the scene has no more Gaussians than the model takes; H-PS, H-S2)
     device: str = "auto"
 
     def __post_init__(self):
@@ -41,7 +40,10 @@ class EncodeConfig:
 
 
 def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: str | Path,
-        overwrite: bool = False) -> Path:
+        overwrite: bool = False, reuse: str | Path | None = None) -> Path:
+    """Encode ``scene_h5`` with ``model`` into ``output`` (cached). ``reuse``: a scene_feats.h5 of the same scene,
+    model and first seed with fewer samples, whose samples are taken as they are instead of encoded again (the
+    retry's eight samples start with ``localize``'s four)."""
     import torch
 
     from .devices import resolve_device
@@ -69,12 +71,12 @@ def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: s
         samples = 1  # every subsample would be the whole scene
         notes.append(f"one sample, not {config.samples}: the scene has no more Gaussians than the model takes "
                      f"({len(g):,} <= {net.cfg.num_gaussians:,})")
-    scenes, points, feats, anchors = [], [], [], []
-    for k in range(samples):
+    points, feats, anchors, frames = _reused(reuse, inputs, config, samples) if reuse is not None else ([], [], [], [])
+    for k in range(len(points), samples):
         scene = prepare_scene(g, net.cfg, seed=config.seed + k)
         with torch.no_grad():
             p, f, a = net.encode_scene(scene)
-        scenes.append(scene)
+        frames.append((len(scene.features_NF), scene.pyramid.voxels, scene.pyramid.radii, scene.centre_3, scene.extent))
         points.append(p.cpu().numpy().astype(np.float32))
         feats.append(f.cpu().numpy().astype(np.float32))
         if a is not None:
@@ -86,18 +88,48 @@ def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: s
         if anchors:  # the fine level's per-point anchor features (fine_query="anchor")
             f.create_dataset("anchor_features", data=np.concatenate(anchors))
         a = f.attrs
-        a["num_gaussians_used"] = len(scenes[0].features_NF)
+        a["num_gaussians_used"] = frames[0][0]
         a["num_points"] = sum(len(p) for p in points)
         a["sample_sizes"] = np.array([len(p) for p in points], np.int64)
-        a["voxels"] = np.array([s.pyramid.voxels for s in scenes], np.float64)
-        a["radii"] = np.array([s.pyramid.radii for s in scenes], np.float64)
-        a["pe_centre"] = np.array([s.centre_3 for s in scenes], np.float64)
-        a["pe_extent"] = np.array([s.extent for s in scenes], np.float64)
+        for i, key in enumerate(("voxels", "radii", "pe_centre", "pe_extent"), 1):
+            a[key] = np.array([fr[i] for fr in frames], np.float64)
         a["notes"] = "; ".join(notes)
 
     write_h5(output, "scene_features", config=cfg_json, inputs=inputs, scene_id=meta["scene_id"], fill=fill,
              model_id=model_id)
     return output
+
+
+def _reused(path: str | Path, inputs: dict, config: EncodeConfig, samples: int) -> tuple[list, list, list, list]:
+    """The samples of another scene_feats.h5 of the same scene, model, device-independent config and first seed, as
+    (points, features, anchor features, frames) lists; empty lists when it is not one (nothing is reused)."""
+    import h5py
+
+    from .artifacts import read_meta
+
+    path = Path(path)
+    if not (path.is_file() and h5py.is_hdf5(path)):
+        return [], [], [], []
+    with h5py.File(path, "r") as f:
+        meta = read_meta(f)
+        cfg = meta.get("config", {})
+        same = (str(f.attrs.get("format", "")) == "scene_features"
+                and meta.get("inputs", {}).get("scene", {}).get("scene_id") == inputs["scene"]["scene_id"]
+                and meta.get("inputs", {}).get("scene", {}).get("path") == inputs["scene"]["path"]
+                and meta.get("model_id") == inputs["model"]["model_id"] and cfg.get("seed") == config.seed)
+        if not same:
+            return [], [], [], []
+        sizes, centre, extent = _samples(f, path)
+        n = min(len(sizes), samples)
+        ends = np.cumsum(sizes)
+        starts = ends - sizes
+        a = f.attrs
+        used = int(a["num_gaussians_used"])
+        pts, fts = f["points"][...], f["features"][...]
+        anc = f["anchor_features"][...] if "anchor_features" in f else None
+        return ([pts[starts[k]:ends[k]] for k in range(n)], [fts[starts[k]:ends[k]] for k in range(n)],
+                [] if anc is None else [anc[starts[k]:ends[k]] for k in range(n)],
+                [(used, a["voxels"][k], a["radii"][k], centre[k], float(extent[k])) for k in range(n)])
 
 
 def _samples(f, path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -12,10 +12,17 @@ both can be scored.
 
 A second hypothesis for the views refinement cannot verify (none of its iterations found ``min_inliers`` SIFT
 inliers against the render at the pose: the pose is wrong, or the view shows too little): with ``retry_samples``,
-those queries are matched again against a scene encoded as that many subsamples (scene_feats_retry.h5,
-matches_retry.h5), solved (poses_retry.h5) and refined (refined_retry.h5); a query whose retry refinement is
-accepted takes that result in refined.h5 (attribute ``retry``). A view still unverified keeps its pose with the
-reason, which ``localize`` prints (EXPERIMENTS.md, "H-RT").
+those queries are matched again against a scene encoded as that many subsamples (scene_feats_retry.h5, whose first
+samples are scene_feats.h5's, taken as they are; matches_retry.h5), solved (poses_retry.h5) and refined
+(refined_retry.h5); a query whose retry refinement is accepted takes that result in refined.h5 (attribute
+``retry``). A view still unverified keeps its pose with the reason, which ``localize`` prints (EXPERIMENTS.md,
+"H-RT").
+
+Nothing is computed twice in one call: the guided match takes each query's alignment against the scene samples
+from the first match (:class:`stages.match.AlignCache`), the retry its samples from the first encoding, and
+refinement does not repeat an iteration that left the pose where it was. ``timing.json`` records the call's wall time:
+the scene's one-off preparation (prep-gs, encode-scene, the render map) and the rest per query (EXPERIMENTS.md,
+"H-S2").
 
 With ``map = "render"`` no network is used: the matches are made against the training-free render map
 (:mod:`stages.render_map`, built once into OUT_DIR/render_map.h5 from the scene folder's cameras or sampled views),
@@ -45,6 +52,7 @@ class LocalizeConfig:
     refine_iterations: int = 3   # 0: no refinement
     pnp_max_error: float | None = None  # None: pnp's auto threshold
     visibility_passes: int = 2  # pnp's re-solves on the matches the scene shows at the pose (0: off)
+    guided_visibility_passes: int | None = None  # the guided PnP's (None: visibility_passes)
     refine_max_error: float = 4.0
     threshold: float | None = None
     image_width: int | None = None   # network input (None: the model's)
@@ -54,7 +62,7 @@ class LocalizeConfig:
     fine_readout: str | None = None  # None: the model's
     scene_samples: int | None = None  # subsamples of the scene encoded and matched (None: encode-scene's default)
     guided: bool = True  # a guided match and PnP around the first PnP poses
-    retry_samples: int = 8  # scene subsamples of the second hypothesis for unverified views (0: no retry)
+    retry_samples: int = 4  # scene subsamples of the second hypothesis for unverified views (0: no retry; H-RT, H-S2)
     map: str = "network"  # network (a trained model's matches) | render (the training-free render map, no model)
     map_views: str = "auto"  # render map: auto | orbit | inside | a scene folder whose cameras are rendered
     map_extra_views: int = 300  # render map: sampled views added to the cameras'
@@ -68,9 +76,12 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
         out_dir: str | Path, shard: tuple[int, int] | None = None, overwrite: bool = False,
         progress: Callable[[str, int, int], None] | None = None, viz_dir: str | Path | None = None,
         oracle_gt: dict | None = None) -> dict[str, Path]:
+    import time
+
     from . import match, pnp, refine
     from .gaussians import resolve_scene_path
 
+    t_start, prep = time.perf_counter(), []  # prep: seconds of the one-off scene preparation
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sfx = "" if shard is None else f".{shard[0]}-of-{shard[1]}"
@@ -79,13 +90,13 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
         src = resolve_scene_path(scene)
         p = _oracle_matches(src, queries, oracle_gt, out, sfx, shard, overwrite)
     elif cfg.map == "render":
-        p = _render_map_matches(cfg, scene, queries, images, out, sfx, shard, overwrite, step)
+        p = _render_map_matches(cfg, scene, queries, images, out, sfx, shard, overwrite, step, prep)
         src = p.pop("scene_ply")
     elif model is None:
         raise InputError("localize needs --model CKPT, --map render (no model), or --oracle-matches with --gt")
     else:
         src = resolve_scene_path(scene)
-        p = _network_matches(cfg, src, queries, images, model, out, sfx, shard, overwrite, step("matching"))
+        p = _network_matches(cfg, src, queries, images, model, out, sfx, shard, overwrite, step("matching"), prep)
     pnp_cfg = _pnp_config(cfg)
     p["poses"] = pnp.run(pnp_cfg, p["matches"], out / f"poses{sfx}.h5", out / f"poses_pnp{sfx}.txt",
                          overwrite=overwrite, progress=step("pnp"), scene=src)
@@ -102,9 +113,9 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
             p["matches_guided"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
                                             out / f"matches_guided{sfx}.h5", overwrite=overwrite, shard=shard,
                                             progress=step("guided matching"), prior=p["poses"], prior_scene=src)
-        p["poses_guided"] = start = pnp.run(pnp_cfg, p["matches_guided"], out / f"poses_guided{sfx}.h5",
-                                            out / f"poses_guided{sfx}.txt", overwrite=overwrite,
-                                            progress=step("guided pnp"), scene=src)
+        p["poses_guided"] = start = pnp.run(_pnp_config(cfg, guided=True), p["matches_guided"],
+                                            out / f"poses_guided{sfx}.h5", out / f"poses_guided{sfx}.txt",
+                                            overwrite=overwrite, progress=step("guided pnp"), scene=src)
     final = out / f"poses{sfx}.txt"
     if cfg.refine_iterations > 0:
         p["refined"] = refine.run(_refine_config(cfg), start, src, images,
@@ -114,15 +125,38 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
     else:
         pnp.write_poses_txt(start, final)
     if cfg.refine_iterations > 0 and cfg.retry_samples > 0 and oracle_gt is None and cfg.map == "network":
-        _retry(cfg, p, src, queries, images, model, out, sfx, overwrite, step("retrying"))
+        _retry(cfg, p, src, queries, images, model, out, sfx, overwrite, step("retrying"), prep)
     p["poses_txt"] = final
+    p["timing"] = _write_timing(out / f"timing{sfx}.json", len(match.select_shard(list(queries), shard)),
+                                time.perf_counter() - t_start, sum(prep))
     return p
 
 
-def _pnp_config(cfg: LocalizeConfig):
+def _write_timing(path: Path, n: int, total: float, prep: float) -> Path:
+    """This call's wall time: the scene's one-off preparation and the rest per query (stages that were cached cost
+    nothing: a rerun reports its own work)."""
+    import json
+
+    from .artifacts import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps({"queries": n, "total_s": round(total, 3), "preparation_s": round(prep, 3),
+                                   "per_query_s": round((total - prep) / max(n, 1), 3)}, indent=2) + "\n")
+    return path
+
+
+def read_timing(path: str | Path) -> dict:
+    import json
+
+    return json.loads(Path(path).read_text())
+
+
+def _pnp_config(cfg: LocalizeConfig, guided: bool = False):
     from .pnp import PnPConfig
 
-    return PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes)
+    passes = cfg.guided_visibility_passes if guided and cfg.guided_visibility_passes is not None else \
+        cfg.visibility_passes
+    return PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=passes)
 
 
 def _refine_config(cfg: LocalizeConfig):
@@ -138,8 +172,10 @@ def verified(r: dict) -> bool:
 
 
 def _retry(cfg: LocalizeConfig, p: dict, src: Path, queries: dict, images, model, out: Path, sfx: str,
-           overwrite: bool, progress) -> None:
+           overwrite: bool, progress, prep: list) -> None:
     """The second hypothesis for unverified queries (module docstring); updates refined.h5 and poses.txt."""
+    import time
+
     from . import encode_scene, match, pnp, refine
 
     done = pnp.read_results(p["refined"])
@@ -149,7 +185,10 @@ def _retry(cfg: LocalizeConfig, p: dict, src: Path, queries: dict, images, model
     if not todo:
         return
     enc = encode_scene.EncodeConfig(device=cfg.device, samples=cfg.retry_samples)
-    feats = encode_scene.run(enc, p["scene"], model, out / "scene_feats_retry.h5", overwrite=overwrite)
+    t = time.perf_counter()
+    feats = encode_scene.run(enc, p["scene"], model, out / "scene_feats_retry.h5", overwrite=overwrite,
+                             reuse=p["scene_features"])  # its first samples are the first pass's
+    prep.append(time.perf_counter() - t)
     m = match.run(_match_config(cfg), feats, todo, images, model, out / f"matches_retry{sfx}.h5",
                   overwrite=overwrite, progress=progress)
     poses = pnp.run(_pnp_config(cfg), m, out / f"poses_retry{sfx}.h5", out / f"poses_retry{sfx}.txt", overwrite=overwrite,
@@ -183,25 +222,34 @@ def replace_queries(target: Path, source: Path, names: list[str], attrs: dict) -
 
 
 def _network_matches(cfg: LocalizeConfig, src: Path, queries: dict, images: str | Path, model: str | Path,
-                     out: Path, sfx: str, shard, overwrite: bool, progress) -> dict[str, Path]:
-    """prep-gs (with the model's opacity filter), encode-scene and match."""
+                     out: Path, sfx: str, shard, overwrite: bool, progress, prep: list) -> dict[str, Path]:
+    """prep-gs (with the model's opacity filter), encode-scene (their seconds appended to ``prep``) and match."""
+    import time
+
     from . import encode_scene, match, prep_gs
     from .nets.weights import read_model_json
 
+    t = time.perf_counter()
     mcfg = read_model_json(model)
     p = {"scene": prep_gs.run(prep_gs.PrepConfig(min_opacity=mcfg.get("min_opacity", 0.9)), src, out / "scene.h5",
                               overwrite=overwrite)}
     enc = encode_scene.EncodeConfig(device=cfg.device, samples=cfg.scene_samples or encode_scene.EncodeConfig.samples)
     p["scene_features"] = encode_scene.run(enc, p["scene"], model, out / "scene_feats.h5", overwrite=overwrite)
+    prep.append(time.perf_counter() - t)
     p["matches"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
                              out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard, progress=progress)
     return p
 
 
 def _render_map_matches(cfg: LocalizeConfig, scene, queries: dict, images, out: Path, sfx: str, shard,
-                        overwrite: bool, step) -> dict[str, Path]:
-    """The render map (built once into OUT/render_map.h5) and the queries' matches against it."""
+                        overwrite: bool, step, prep: list) -> dict[str, Path]:
+    """The render map (built once into OUT/render_map.h5; its seconds appended to ``prep``) and the queries'
+    matches against it."""
+    import time
+
     from . import render_map
+
+    t = time.perf_counter()
 
     views, cameras = render_map.parse_views(cfg.map_views)
     mcfg = render_map.RenderMapConfig(views=views, extra_views=cfg.map_extra_views)
@@ -209,6 +257,7 @@ def _render_map_matches(cfg: LocalizeConfig, scene, queries: dict, images, out: 
     p = {"scene_ply": src}
     p["render_map"] = render_map.build(mcfg, scene, out / "render_map.h5", cameras=cameras, overwrite=overwrite,
                                        progress=step("rendering the map"))
+    prep.append(time.perf_counter() - t)
     p["matches"] = render_map.match_run(_render_match_config(cfg), p["render_map"], queries, images,
                                         out / f"matches{sfx}.h5", overwrite=overwrite, shard=shard,
                                         progress=step("matching"))

@@ -19,7 +19,7 @@ the points, is matched as without one; the query's attribute ``guided`` says whi
 projects them, so a gross failure gets many "inliers" at the wrong pose. Measured (EXPERIMENTS.md, "H-GM";
 ``localize`` on room111's 19 held-out views): the default recipe's snapshots at 15 and 30 minutes 16 -> 47 % and
 47 -> 84 % within 5 cm/5 deg; the best cell of the 3 x 3 around the projection by confidence instead of the projected
-cell was worse (scripts/guided_probe.py).
+cell was worse (scripts/research/guided_probe.py).
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ import numpy as np
 
 from .errors import InputError
 from .images import DEFAULT_MAX_PIXELS
-from .pnp import VISIBILITY_TOL
+from .pnp import VISIBILITY_SIDE, VISIBILITY_TOL
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,7 @@ class MatchConfig:
     fine_readout: str | None = None     # mean | peak; None: the model's
     guided: bool = False                # matched around the prior poses (module docstring; set by run's prior)
     visibility_tol: float = VISIBILITY_TOL  # guided: relative depth tolerance of the visibility test (pnp's)
+    visibility_side: int = VISIBILITY_SIDE  # guided: long side of that test's depth render (pnp's)
 
     def __post_init__(self):
         if self.fine_readout not in (None, "mean", "peak"):
@@ -60,7 +61,51 @@ class MatchConfig:
         if not d["guided"]:
             d.pop("guided")
             d.pop("visibility_tol")
+            d.pop("visibility_side")
         return d
+
+
+ALIGN_CACHE_BYTES = 1 << 30  # alignments kept for the guided match (about 15 MB a query with the cpu preset)
+
+
+class AlignCache:
+    """Alignments (``net.align``'s output) of query images against the scene's samples, kept in this process so that
+    a query's guided match reuses its first match's (the same inputs give the same tensors; the guided pass only
+    changes the coarse pairs). Filled up to ``max_bytes``: the queries after that are aligned again."""
+
+    def __init__(self, max_bytes: int = ALIGN_CACHE_BYTES):
+        self.max_bytes, self.bytes, self.items = max_bytes, 0, {}
+
+    def get(self, key):
+        return self.items.get(key)
+
+    def put(self, key, aligned: tuple) -> None:
+        import torch
+
+        if key in self.items:
+            return
+        n = sum(t.numel() * t.element_size() for t in aligned if isinstance(t, torch.Tensor))
+        if self.bytes + n <= self.max_bytes:
+            self.items[key] = aligned
+            self.bytes += n
+
+
+ALIGNED = AlignCache()
+
+
+def _sample_key(sf: dict, k: int, a: int, b: int) -> bytes:
+    """A scene sample's identity by its content (the same sample in scene_feats.h5 and scene_feats_retry.h5 is one)."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for arr in (sf["points"][a:b], sf["features"][a:b], sf["pe_centre"][k], sf["pe_extent"][k:k + 1]):
+        h.update(np.ascontiguousarray(arr).data)
+    return h.digest()
+
+
+def _file_key(path: Path) -> tuple:
+    st = path.stat()
+    return str(path.resolve()), st.st_mtime_ns, st.st_size
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -157,13 +202,14 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
                   "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
     priors, gaussians = {}, None
     if prior is not None:
-        from .raster import render
+        from .pnp import visibility_depth
 
         priors, gaussians = _load_prior(prior, prior_scene, sf["scene_id"], inputs)
     if net.uses_anchor_features and sf["anchor_features"] is None:
         raise InputError("has no anchor_features, which this model's fine level needs; rerun encode-scene", feats_path)
     samples = []  # per subsample: (first row, points, features, PE centre, PE extent, anchor features or None)
     ends = np.cumsum(sf["sample_sizes"])
+    sample_keys = [_sample_key(sf, k, a, b) for k, (a, b) in enumerate(zip(ends - sf["sample_sizes"], ends))]
     for k, (a, b) in enumerate(zip(ends - sf["sample_sizes"], ends)):
         samples.append((int(a), torch.as_tensor(sf["points"][a:b], device=device),
                         torch.as_tensor(sf["features"][a:b], device=device),
@@ -183,16 +229,22 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
             P = priors.get(name)
             pairs = [None] * len(samples)
             if P is not None:
-                depth = render(gaussians, cam, P).depth_HW
+                depth = visibility_depth(gaussians, cam, P, config.visibility_side)
                 pairs = [guided_pairs(sf["points"][a:b], cam, P, depth, (W, H), config.visibility_tol, device)
                          for a, b in zip(ends - sf["sample_sizes"], ends)]
                 if not any(len(j) for _, j in pairs):  # the prior shows none of the points: matched as without it
                     P, pairs = None, [None] * len(samples)
+            qkey = (model_id, _file_key(images / name), camera_to_text(cam), W, H, str(device))
             with torch.no_grad():
-                encoded = net.image_encoder(x)  # once per query, whatever the number of scene samples
-                for (first, points, feats, centre, extent, anchor), pr in zip(samples, pairs):
-                    out = net(x, points, feats, centre, extent, threshold=config.threshold, anchor_SA=anchor,
-                              image_features=encoded, pairs=pr)
+                encoded = None  # once per query, whatever the number of scene samples
+                for (first, points, feats, centre, extent, anchor), pr, skey in zip(samples, pairs, sample_keys):
+                    aligned = ALIGNED.get((*qkey, skey))
+                    if aligned is None:
+                        if encoded is None:
+                            encoded = net.image_encoder(x)
+                        aligned = net.align(x, points, feats, centre, extent, encoded)
+                        ALIGNED.put((*qkey, skey), aligned)
+                    out = net.match_aligned(aligned, points, threshold=config.threshold, anchor_SA=anchor, pairs=pr)
                     parts.append((out["xy"].cpu().numpy(), out["points3d"].cpu().numpy(), out["mconf"].cpu().numpy(),
                                   out["j"].cpu().numpy() + first, out["var"].cpu().numpy()))
             xy, X, score, ids, var = (np.concatenate(c) for c in zip(*parts))

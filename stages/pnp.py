@@ -27,7 +27,8 @@ training's ground truth makes (:func:`stages.data.gt.depth_agrees`). A network m
 does not see (behind a wall, outside the frame) to some cell; near their projection such matches are consistent
 enough to stay RANSAC inliers and pull the pose off. The depth render is the only use of the scene: no pixels are
 matched again (that is ``refine``). ``visibility_passes`` times, each from the latest pose; a re-solve that fails
-keeps the pose before it (EXPERIMENTS.md, "H-VR").
+keeps the pose before it (EXPERIMENTS.md, "H-VR"). The depth is rendered at 320 px on the long side
+(``visibility_side``; a 640 x 480 render costs 2.5 times as much, and the test reads one depth per point: H-S2).
 """
 from __future__ import annotations
 
@@ -43,6 +44,7 @@ from .errors import InputError
 DEFAULT_MAX_ERROR = 8.0  # original pixels, for matches that carry no network size
 AUTO_NET_PX = {True: 6.0, False: 8.0}  # network pixels, by whether the model has a fine level
 VISIBILITY_TOL = 0.1  # relative depth tolerance of the visibility re-solve (0.05 and 0.1 measured, EXPERIMENTS.md)
+VISIBILITY_SIDE = 320  # long side of the visibility test's depth render (0: the query's own size; H-VS)
 
 
 def auto_max_error(model_cfg, scale_xy: tuple[float, float]) -> float:
@@ -65,6 +67,7 @@ class PnPConfig:
     seed: int = 0
     visibility_passes: int = 2  # re-solves on the matches the scene shows at the pose (needs the scene; 0: off)
     visibility_tol: float = VISIBILITY_TOL
+    visibility_side: int = VISIBILITY_SIDE
 
     def __post_init__(self):
         if self.max_error is not None and self.max_error <= 0:
@@ -78,6 +81,8 @@ class PnPConfig:
             raise InputError(f"--visibility-passes {self.visibility_passes} must be 0 or more")
         if not self.visibility_tol > 0:
             raise InputError(f"--visibility-tol {self.visibility_tol} must be positive")
+        if self.visibility_side < 0:
+            raise InputError(f"--visibility-side {self.visibility_side} must be 0 (the query's size) or more")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -125,12 +130,26 @@ def solve(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConf
     return PoseResult(True, "", m, n_in, M, mask)
 
 
+def visibility_depth(gaussians, camera, cam_from_world_34: np.ndarray, max_side: int = VISIBILITY_SIDE) -> np.ndarray:
+    """The z-depth the visibility test reads: ``camera``'s view rendered at ``max_side`` pixels on its long side
+    (0, or a camera no larger: its own size); :func:`visible_matches` takes it at any size."""
+    from .geometry.cameras import scaled_camera
+    from .raster import render
+
+    w, h = int(camera.width), int(camera.height)
+    if 0 < max_side < max(w, h):
+        s = max_side / max(w, h)
+        camera = scaled_camera(camera, max(1, round(w * s)), max(1, round(h * s)))
+    return render(gaussians, camera, cam_from_world_34).depth_HW
+
+
 def visible_matches(points3D_M3: np.ndarray, camera, cam_from_world_34: np.ndarray, depth_HW: np.ndarray,
                     rel_tol: float) -> np.ndarray:
     """(M,) bool: the points a z-depth render ``depth_HW`` of ``camera`` at ``cam_from_world`` shows (in front,
-    inside the image through the full camera model, on the rendered surface within ``rel_tol``)."""
+    inside the image through the full camera model, on the rendered surface within ``rel_tol``). The render may be
+    smaller than the camera (:func:`visibility_depth`): it is read through the camera resized to it."""
     from .data.gt import depth_agrees
-    from .geometry.cameras import project
+    from .geometry.cameras import project, scaled_camera
 
     M = np.asarray(cam_from_world_34, np.float64)[:3]
     X = np.asarray(points3D_M3, np.float64)
@@ -139,8 +158,11 @@ def visible_matches(points3D_M3: np.ndarray, camera, cam_from_world_34: np.ndarr
     inside = (Xc[:, 2] > 1e-2) & np.isfinite(uv).all(1)
     inside[inside] &= ((uv[inside, 0] >= 0) & (uv[inside, 0] < camera.width) & (uv[inside, 1] >= 0)
                        & (uv[inside, 1] < camera.height))
+    dcam = camera
+    if depth_HW.shape != (camera.height, camera.width):
+        dcam = scaled_camera(camera, depth_HW.shape[1], depth_HW.shape[0])
     vis = np.zeros(len(X), bool)
-    vis[np.flatnonzero(inside)] = depth_agrees(Xc[inside], camera, depth_HW, rel_tol)
+    vis[np.flatnonzero(inside)] = depth_agrees(Xc[inside], dcam, depth_HW, rel_tol)
     return vis
 
 
@@ -148,14 +170,12 @@ def solve_visible(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg:
     """:func:`solve`, then ``cfg.visibility_passes`` re-solves on the matches whose point ``gaussians`` (the full
     3DGS) show at the latest pose; masks stay over all M matches. A re-solve that fails ends the passes and keeps
     the pose before it."""
-    from .raster import render
-
     r = solve(points2D_M2, points3D_M3, camera, cfg)
     kp, X = np.asarray(points2D_M2, np.float64), np.asarray(points3D_M3, np.float64)
     for _ in range(cfg.visibility_passes):
         if not r.success:
             break
-        depth = render(gaussians, camera, r.cam_from_world).depth_HW
+        depth = visibility_depth(gaussians, camera, r.cam_from_world, cfg.visibility_side)
         keep = visible_matches(X, camera, r.cam_from_world, depth, cfg.visibility_tol)
         r2 = solve(kp[keep], X[keep], camera, cfg)
         if not r2.success:

@@ -4,7 +4,8 @@ lift the render's keypoints with the rendered depth, and solve PnP + RANSAC agai
 Render keypoints on a depth edge are left out (``max_depth_spread``; all are used again when PnP fails
 without them). An iteration whose PnP has fewer than ``min_inliers`` inliers keeps the previous pose. Each
 iteration is recorded per query: ``iter_cam_from_world (I, 3, 4)``, ``iter_num_matches``, ``iter_num_inliers``,
-``iter_accepted``. Input poses come from poses.h5 (cameras included) or any hloc poses.txt with a query list,
+``iter_accepted``. An iteration after one that was not accepted would render, match and solve at the same pose,
+exactly as it did: it is recorded as its copy, not run. Input poses come from poses.h5 (cameras included) or any hloc poses.txt with a query list,
 so the poses of other localizers can be refined too.
 
 A second start (``fallback``, another poses.h5 of the same queries: ``localize`` gives the first PnP's poses when
@@ -112,7 +113,12 @@ def refine_query(g, rgb_HW3: np.ndarray, camera, pose_34: np.ndarray, cfg: Refin
     record = {"iter_cam_from_world": [], "iter_num_matches": [], "iter_num_inliers": [], "iter_accepted": []}
     last = PoseResult(True, "", 0, 0, pose, np.zeros(0, bool))
     matches = (np.zeros((0, 2)), np.zeros((0, 3)))
-    for _ in range(cfg.iterations):
+    for it in range(cfg.iterations):
+        if it and not record["iter_accepted"][-1]:
+            # the pose did not move: this iteration would render, match and solve exactly as the last one did
+            for k in record:
+                record[k].append(record[k][-1].copy() if k == "iter_cam_from_world" else record[k][-1])
+            continue
         view = render(g, camera, pose, background=cfg.background)
         rendered = (np.clip(view.rgb_HW3, 0, 1) * 255 + 0.5).astype(np.uint8)
         kq, kr = matcher(rgb_HW3, rendered)

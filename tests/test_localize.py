@@ -280,6 +280,9 @@ def test_unverified_views_get_a_second_hypothesis_and_say_why(small_room, tiny_m
     with h5py.File(out / "scene_feats_retry.h5") as f:
         assert len(f.attrs["sample_sizes"]) == 2
     s = json.loads(r.stdout)
+    t = s["timing"]  # this call's time, the scene's preparation apart
+    assert t["queries"] == len(refined) and 0 < t["preparation_s"] < t["total_s"]
+    assert t["per_query_s"] == pytest.approx((t["total_s"] - t["preparation_s"]) / len(refined), abs=2e-3)
     for n in unverified:
         assert s["queries"][n]["reason"].startswith("unverified: no iteration improved" if refined[n]["success"]
                                                     else "no initial pose")
@@ -292,6 +295,7 @@ def test_unverified_views_get_a_second_hypothesis_and_say_why(small_room, tiny_m
     assert read_results(out / "refined.h5")[kept]["retry"] == "scene samples 2"
     r = runner.invoke(app, args + ["-o", str(tmp_path / "table")])
     assert r.exit_code == 0 and all(refined[n]["reason"][:20] in r.stderr.replace("\n", "") for n in unverified)
+    assert f"{len(refined)} queries in " in r.stderr and " s a query, after the scene's one-off preparation" in r.stderr
     r = runner.invoke(app, args + ["-o", str(tmp_path / "none"), "--retry-samples", "0", "-q"])
     assert r.exit_code == 0 and not (tmp_path / "none" / "matches_retry.h5").exists()
 

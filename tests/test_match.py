@@ -7,6 +7,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+import typer
 from typer.testing import CliRunner
 
 from gsvisloc_cli.app import app
@@ -270,6 +271,8 @@ def test_scene_samples_cli_defaults_agree_with_encode_config():
     from gsvisloc_cli.app import SceneSamplesOpt
 
     assert SceneSamplesOpt.default == encode_scene.EncodeConfig().samples
+    samples = next(p for p in typer.main.get_command(app).commands["encode-scene"].params if p.name == "samples")
+    assert samples.default == encode_scene.EncodeConfig().samples
     r = runner.invoke(app, ["encode-scene", "--help"])
     assert "--samples" in r.output
 
@@ -415,3 +418,70 @@ def test_oracle_keypoints_lie_inside_the_image(tmp_path, scene):
     assert len(kp) > 100
     assert (kp >= 0).all() and (kp[:, 0] <= 96).all() and (kp[:, 1] <= 64).all()
     assert (kp[:, 0] == 0).any() or (kp[:, 0] == 96).any()  # the noise did reach past a border: clamped there
+
+
+def test_the_guided_match_reuses_the_first_matchs_alignment_with_the_same_result(tmp_path, scene, model_path,
+                                                                                   monkeypatch):
+    """Issue 50: a query's guided match takes its alignment from the first match's (kept in the process) instead of
+    running the image encoder and the attention again; its matches are the same as when everything is recomputed."""
+    from stages import pnp
+    from stages.artifacts import BatchWriter
+    from stages.nets.model import GSVisLoc
+
+    d, ply, _ = scene
+    cam_text = "PINHOLE 320 240 260 260 160 120"
+    qs = {n: parse_camera(cam_text) for n in ("a.png", "c.png")}
+    monkeypatch.setattr(match, "ALIGNED", match.AlignCache())
+    plain = match.run(match.MatchConfig(threshold=0.0), ply, qs, d / "images", model_path, tmp_path / "m.h5")
+    feats = tmp_path / "m_scene_feats.h5"
+    assert len(match.ALIGNED.items) == 2 * len(encode_scene.load_features(feats)["sample_sizes"])
+    with h5py.File(plain) as f:
+        scene_id = str(f.attrs["scene_id"])
+    prior = tmp_path / "prior.h5"
+    with BatchWriter(prior, "poses", config={}, inputs={}, scene_id=scene_id, model_id=None) as w:
+        for n in qs:
+            r = pnp.PoseResult(True, "", 0, 0, np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]]), np.zeros(0, bool))
+            ds, attrs = pnp.result_datasets(r)
+            w.add(n, ds, {**attrs, "camera": cam_text})
+    calls = []
+    align = GSVisLoc.align
+    monkeypatch.setattr(GSVisLoc, "align", lambda self, *a, **k: calls.append(1) or align(self, *a, **k))
+    cached = match.run(match.MatchConfig(threshold=0.0), feats, qs, d / "images", model_path, tmp_path / "g.h5",
+                       prior=prior, prior_scene=ply)
+    assert calls == []  # every alignment came from the first match
+    monkeypatch.setattr(match, "ALIGNED", match.AlignCache(max_bytes=0))  # nothing kept: all aligned again
+    fresh = match.run(match.MatchConfig(threshold=0.0), feats, qs, d / "images", model_path, tmp_path / "g2.h5",
+                      prior=prior, prior_scene=ply)
+    assert len(calls) > 0
+    with h5py.File(cached) as a, h5py.File(fresh) as b:
+        for n in qs:
+            assert bool(a[n].attrs["guided"])
+            for k in ("keypoints", "points3D", "scores", "point_ids", "variance"):
+                assert np.array_equal(a[n][k][...], b[n][k][...]), (n, k)
+
+
+def test_encoding_more_samples_reuses_the_samples_already_encoded(tmp_path, scene, model_path, monkeypatch):
+    """The retry's scene encoding (more samples, the same first seed) takes the samples another encoding already
+    holds instead of encoding them again, and writes the same file as an encoding from nothing."""
+    from stages.nets.model import GSVisLoc
+
+    _, ply, _ = scene
+    scene_h5 = prep_gs.run(prep_gs.PrepConfig(), ply, tmp_path / "scene.h5")
+    two = encode_scene.run(encode_scene.EncodeConfig(samples=2), scene_h5, model_path, tmp_path / "two.h5")
+    calls = []
+    enc = GSVisLoc.encode_scene
+    monkeypatch.setattr(GSVisLoc, "encode_scene", lambda self, *a, **k: calls.append(1) or enc(self, *a, **k))
+    three = encode_scene.run(encode_scene.EncodeConfig(samples=3), scene_h5, model_path, tmp_path / "three.h5",
+                             reuse=two)
+    assert len(calls) == 1  # only the third sample was encoded
+    fresh = encode_scene.run(encode_scene.EncodeConfig(samples=3), scene_h5, model_path, tmp_path / "fresh.h5")
+    assert len(calls) == 4
+    a, b = encode_scene.load_features(three), encode_scene.load_features(fresh)
+    for k in ("points", "features", "sample_sizes", "pe_centre", "pe_extent"):
+        assert np.array_equal(a[k], b[k]), k
+    assert (a["anchor_features"] is None) == (b["anchor_features"] is None)
+    if a["anchor_features"] is not None:
+        assert np.array_equal(a["anchor_features"], b["anchor_features"])
+    other = encode_scene.run(encode_scene.EncodeConfig(samples=3, seed=5), scene_h5, model_path, tmp_path / "s5.h5",
+                             reuse=two)  # another first seed: nothing to reuse
+    assert len(calls) == 7 and not np.array_equal(encode_scene.load_features(other)["points"], a["points"])

@@ -291,3 +291,40 @@ def test_refine_falls_back_to_the_second_start_where_the_first_refines_nothing(s
             assert np.allclose(f[n]["initial_cam_from_world"][...], np.asarray(near[n].matrix()))
             assert np.allclose(f[n]["cam_from_world"][...], fd[n]["cam_from_world"][...])  # as refined from it
         assert "fallback" in json.loads(f.attrs["inputs"])
+
+
+def test_an_iteration_after_a_rejected_one_is_not_run_again(small_room, monkeypatch):
+    """Issue 50: a rejected iteration leaves the pose where it was, so the next would render, match and solve the
+    same (it is deterministic: two runs from one pose agree); refine records it without running it."""
+    from stages import raster
+    from stages.geometry import read_queries
+    from stages.images import read_rgb
+    from stages.gaussians import load_gaussians
+    from stages.matchers import get_matcher
+
+    gt = read_poses(small_room / "gt_test.txt")
+    name = sorted(gt)[0]
+    cam = read_queries(small_room / "queries_with_intrinsics.txt")[name]
+    rgb = read_rgb(small_room / "images" / name)
+    g = load_gaussians(small_room / "scene.ply")
+    M = np.asarray(gt[name].matrix())
+    far = np.c_[M[:, :3], M[:, 3] + np.array([0.0, 0.0, -100.0])]  # nothing to match there: rejected
+    cfg = refine.RefineConfig(iterations=1)
+    once = [refine.refine_query(g, rgb, cam, far, cfg, get_matcher("sift"))["record"] for _ in range(2)]
+    for k in ("iter_num_matches", "iter_num_inliers", "iter_accepted"):
+        assert once[0][k] == once[1][k]
+    assert np.array_equal(once[0]["iter_cam_from_world"][0], once[1]["iter_cam_from_world"][0])
+    assert once[0]["iter_accepted"] == [False]
+    renders = []
+    real = raster.render
+    monkeypatch.setattr(raster, "render", lambda *a, **k: renders.append(1) or real(*a, **k))
+    out = refine.refine_query(g, rgb, cam, far, refine.RefineConfig(iterations=3), get_matcher("sift"))
+    assert len(renders) == 1
+    rec = out["record"]
+    assert rec["iter_accepted"] == [False] * 3 and rec["iter_num_inliers"] == once[0]["iter_num_inliers"] * 3
+    assert all(np.array_equal(P, far) for P in rec["iter_cam_from_world"]) and np.array_equal(out["pose"], far)
+    near = perturb({name: gt[name]}, 3.0, 1.0)[name]  # every iteration accepted: all three are run
+    renders.clear()
+    out = refine.refine_query(g, rgb, cam, np.asarray(near.matrix()), refine.RefineConfig(iterations=3),
+                              get_matcher("sift"))
+    assert out["record"]["iter_accepted"] == [True] * 3 and len(renders) == 3

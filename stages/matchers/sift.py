@@ -32,20 +32,36 @@ class SiftMatcher:
         # OpenCV puts pixel centres at integers; ours are at +0.5
         return np.array([k.pt for k in kps], np.float32) + 0.5, desc.astype(np.float32)
 
+    def _detect_first(self, rgb_HW3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`detect`, remembered for the last image: refine matches one query to a render per iteration."""
+        import hashlib
+
+        a = np.ascontiguousarray(rgb_HW3)
+        key = (a.shape, str(a.dtype), hashlib.blake2b(a.data, digest_size=16).digest())
+        if getattr(self, "_first", (None,))[0] != key:
+            self._first = (key, self.detect(a))
+        return self._first[1]
+
     def __call__(self, rgb0: np.ndarray, rgb1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k0, d0 = self.detect(rgb0)
+        k0, d0 = self._detect_first(rgb0)
         k1, d1 = self.detect(rgb1)
         if len(k0) < 2 or len(k1) < 2:
             return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
-        i01, ok01 = _ratio_nn(d0, d1, self.ratio)
-        i10, ok10 = _ratio_nn(d1, d0, self.ratio)
+        d2 = _sq_distances(d0, d1)  # once for both directions
+        i01, ok01 = _ratio_nn(d2, self.ratio)
+        i10, ok10 = _ratio_nn(d2.T, self.ratio)
         idx0 = np.flatnonzero(ok01 & (i10[i01] == np.arange(len(d0))) & ok10[i01])
         return k0[idx0], k1[i01[idx0]]
 
 
-def _ratio_nn(a: np.ndarray, b: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest neighbour in b of each row of a, and whether it passes the ratio test."""
-    d2 = (a * a).sum(1)[:, None] - 2 * a @ b.T + (b * b).sum(1)[None]  # (Na, Nb) squared distances
+def _sq_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(Na, Nb) squared distances between the rows of a and b."""
+    return (a * a).sum(1)[:, None] - 2 * a @ b.T + (b * b).sum(1)[None]
+
+
+def _ratio_nn(d2: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest neighbour (a column) of each row of the squared distances ``d2``, and whether it passes the ratio
+    test."""
     part = np.argpartition(d2, 1, axis=1)[:, :2]
     d_two = np.take_along_axis(d2, part, 1)
     order = np.argsort(d_two, 1)

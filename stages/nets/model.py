@@ -258,7 +258,15 @@ class GSVisLoc(nn.Module):
         (guided matching, B = 1: the fine level places each point in the window of the given cell)."""
         if self.uses_anchor_features and anchor_SA is None:
             raise ValueError("this model's fine level needs the scene's anchor features (encode_scene's third output)")
-        img, pts, fine, wc = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent, image_features)
+        aligned = self.align(image_B3HW, points_S3, feats_SC, centre_3, extent, image_features)
+        return self.match_aligned(aligned, points_S3, threshold, anchor_SA, pairs)
+
+    def match_aligned(self, aligned: tuple, points_S3: torch.Tensor, threshold: float | None = None,
+                      anchor_SA: torch.Tensor | None = None,
+                      pairs: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
+        """:meth:`forward` after :meth:`align` (its output ``aligned``): the coarse and fine levels, so that one
+        alignment serves a query's first and guided match."""
+        img, pts, fine, wc = aligned
         if pairs is None:
             conf, b, i, j, mconf = self.coarse(img, pts, threshold=threshold)
         else:
