@@ -48,13 +48,13 @@ def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: s
 
     from .devices import resolve_device
     from .nets.model import prepare_scene
-    from .nets.weights import load_model
+    from .nets.weights import load_inference_model
     from .prep_gs import load_scene
 
     output = Path(output)
     g, meta = load_scene(scene_h5)
     device = resolve_device(config.device)
-    net, model_id = load_model(model, device)
+    net, model_id = load_inference_model(model, device)
     inputs = {"scene": {"path": str(Path(scene_h5).resolve()), "scene_id": meta["scene_id"]},
               "model": {"path": str(Path(model).resolve()), "model_id": model_id}}
     cfg_json = {**config.to_json(), "model": net.cfg.to_json()}

@@ -178,13 +178,13 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     from .encode_scene import load_features
     from .geometry import camera_to_text
     from .images import read_query
-    from .nets.weights import load_model
+    from .nets.weights import load_inference_model
 
     output, images = Path(output), Path(images)
     device = resolve_device(config.device)
-    net, model_id = load_model(model, device)
-    if config.fine_readout and net.fine is not None:
-        net.fine.readout = config.fine_readout
+    net, model_id = load_inference_model(model, device)
+    if net.fine is not None:  # the shared model keeps no earlier call's choice
+        net.fine.readout = config.fine_readout or net.cfg.fine_readout
     feats_path = resolve_scene_features(scene, model, output.parent, output.stem, model_id, config.device,
                                         samples=scene_samples)
     sf = load_features(feats_path)

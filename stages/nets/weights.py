@@ -87,6 +87,25 @@ def read_model_json(path: str | Path) -> dict:
         raise InputError(f"bad model config ({e})".replace("\n", " "), cfg_path) from None
 
 
+_INFERENCE: dict = {}  # (weights file, its mtime and size, device) -> (model, model_id)
+
+
+def load_inference_model(path: str | Path, device: str = "cpu"):
+    """:func:`load_model`, kept in this process for the next stage that asks for the same file (``localize`` runs
+    encode-scene, match and the guided match with one model). For inference only: the model must not be trained or
+    changed (training loads its own with :func:`load_model`)."""
+    weights, _ = checkpoint_paths(path)
+    try:
+        st = weights.stat()
+        key = (str(weights.resolve()), st.st_mtime_ns, st.st_size, str(device))
+    except OSError:
+        return load_model(path, device)  # not there: load_model says so
+    if key not in _INFERENCE:
+        _INFERENCE.clear()  # one model at a time
+        _INFERENCE[key] = load_model(path, device)
+    return _INFERENCE[key]
+
+
 def load_model(path: str | Path, device: str = "cpu"):
     """(model in eval mode, model_id = sha256 of the weights file). Config and weights must agree exactly."""
     import torch
