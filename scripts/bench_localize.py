@@ -105,8 +105,10 @@ def driver(tree: str, scene: str, model: str, queries: str, out: str, variant_js
 
 
 def _warm_up() -> None:
-    """Load (or compile, in a fresh worktree) the rasterizer's numba kernels before anything is timed."""
+    """Import torch and timm (about 3 s a process, which any command using the network pays once) and load (or
+    compile, in a fresh worktree) the rasterizer's numba kernels before anything is timed."""
     import numpy as np
+    import timm  # noqa: F401  (imports torch and torchvision)
 
     from stages.gaussians.random import random_gaussians
     from stages.geometry import parse_camera
