@@ -349,7 +349,8 @@ def main() -> None:
     ap.add_argument("--baseline", metavar="REV", help="localize case: also run the chain of this git revision "
                     "(a worktree), first, in the same run")
     args = ap.parse_args()
-    names = [n for n in sorted(CASES) if n not in ("train-step", "guided", "localize") or args.scene] if args.case == "all" else [args.case]
+    needs_scene = ("train-step", "guided", "localize")
+    names = [n for n in sorted(CASES) if n not in needs_scene or args.scene] if args.case == "all" else [args.case]
     print(f"Machine: {machine()}; {time.strftime('%Y-%m-%d')}\n")
     for name in names:
         print(CASES[name](args) + "\n")

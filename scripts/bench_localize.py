@@ -77,17 +77,16 @@ def driver(tree: str, scene: str, model: str, queries: str, out: str, variant_js
             return r
         setattr(mod, name, timed)
 
-    mods = [prep_gs, encode_scene, match, pnp, refine]
+    for m in (prep_gs, encode_scene, match, pnp, refine):
+        wrap(m)
     try:
         from stages import render_map
-        mods.append(render_map)
+    except ImportError:  # a tree from before the render map
+        render_map = None
+    if render_map is not None:
         wrap(render_map, "build")
         wrap(render_map, "match_run")
-    except ImportError:
-        pass
-    for m in mods[:5]:
-        wrap(m)
-    fields = {f for f in localize.LocalizeConfig.__dataclass_fields__}
+    fields = set(localize.LocalizeConfig.__dataclass_fields__)
     variant = json.loads(variant_json)
     unknown = sorted(set(variant) - fields)
     if unknown:

@@ -9,8 +9,8 @@ A scene with more Gaussians than the model takes is encoded as ``samples`` subsa
 ``seed + 1``, ...), stored one after the other in the same datasets: attribute ``sample_sizes (K,)`` says how
 many rows each has, and the frame (``pe_centre (K, 3)``, ``pe_extent (K,)``) and the voxel sizes and radii
 (``(K, L)``) are per sample. ``match`` matches a query against each and pools the matches into one PnP
-(EXPERIMENTS.md, H-PS: pooled samples are ahead of one; H-S2: two level with four, at half the cost a query). Files written before this had one sample and the frame as ``(3,)`` and a
-scalar; they are read as one sample.
+(EXPERIMENTS.md, H-PS: pooled samples are ahead of one; H-S2: two level with four, at half the cost a query).
+Files written before this had one sample and the frame as ``(3,)`` and a scalar; they are read as one sample.
 """
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def run(config: EncodeConfig, scene_h5: str | Path, model: str | Path, output: s
         overwrite: bool = False, reuse: str | Path | None = None) -> Path:
     """Encode ``scene_h5`` with ``model`` into ``output`` (cached). ``reuse``: a scene_feats.h5 of the same scene,
     model and first seed with fewer samples, whose samples are taken as they are instead of encoded again (the
-    retry's eight samples start with ``localize``'s four)."""
+    retry's four samples start with ``localize``'s two)."""
     import torch
 
     from .devices import resolve_device

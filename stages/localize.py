@@ -126,6 +126,7 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
         pnp.write_poses_txt(start, final)
     if cfg.refine_iterations > 0 and cfg.retry_samples > 0 and oracle_gt is None and cfg.map == "network":
         _retry(cfg, p, src, queries, images, model, out, sfx, overwrite, step("retrying"), prep)
+    match.ALIGNED.clear()  # kept for this call's guided match and retry only
     p["poses_txt"] = final
     p["timing"] = _write_timing(out / f"timing{sfx}.json", len(match.select_shard(list(queries), shard)),
                                 time.perf_counter() - t_start, sum(prep))

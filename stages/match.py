@@ -15,11 +15,9 @@ in, whatever the mutual nearest neighbours say; the fine level then places the p
 image (a prior a cell off is still placed where the image shows the point: the window reaches half of each
 neighbour). ``scores`` is the dual-softmax confidence of the pair. No pixels are rendered or matched but the
 network's (GS-CPR's rendering is ``refine``). A query whose prior failed, or at whose prior the 3DGS shows none of
-the points, is matched as without one; the query's attribute ``guided`` says which. A prior far off is confirmed, not corrected: the points are placed near where it
-projects them, so a gross failure gets many "inliers" at the wrong pose. Measured (EXPERIMENTS.md, "H-GM";
-``localize`` on room111's 19 held-out views): the default recipe's snapshots at 15 and 30 minutes 16 -> 47 % and
-47 -> 84 % within 5 cm/5 deg; the best cell of the 3 x 3 around the projection by confidence instead of the projected
-cell was worse (scripts/research/guided_probe.py).
+the points, is matched as without one; the query's attribute ``guided`` says which. A prior far off is confirmed,
+not corrected: the points are placed near where it projects them, so a gross failure gets many "inliers" at the
+wrong pose (EXPERIMENTS.md, H-GM; the probe: scripts/research/guided_probe.py).
 """
 from __future__ import annotations
 
@@ -78,6 +76,9 @@ class AlignCache:
 
     def get(self, key):
         return self.items.get(key)
+
+    def clear(self) -> None:
+        self.bytes, self.items = 0, {}
 
     def put(self, key, aligned: tuple) -> None:
         import torch

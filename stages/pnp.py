@@ -16,9 +16,7 @@ width and height), e.g. 12 px for a 640 x 480 photo matched at 320 x 240; matche
 RANSAC draws at least ``min_num_trials`` = 1,000 samples before its confidence may stop it. With ~40 % inliers
 the 99.999 % confidence stops pycolmap's P3P after ~170 samples, and a network's matches hold many near-equal
 consensus sets (neighbour-cell matches displaced along the same direction), so which one an early stop lands on
-is a coin toss: over 570 held-out object views (30 learning-curve snapshots) 1,000 samples at least localized
-335-338 within 5 cm/5 deg against 314-323 with pycolmap's 100, over three seeds each, for 48 against 30 ms a
-query (EXPERIMENTS.md, "RANSAC stops too early").
+is a coin toss (EXPERIMENTS.md, H-T).
 
 With the scene (``run(..., scene=)``: the 3DGS the matches were made against) each pose is solved again on the
 matches whose scene point the 3DGS shows at that pose: its z-depth is rendered there and a point counts as seen when
@@ -43,7 +41,7 @@ from .errors import InputError
 
 DEFAULT_MAX_ERROR = 8.0  # original pixels, for matches that carry no network size
 AUTO_NET_PX = {True: 6.0, False: 8.0}  # network pixels, by whether the model has a fine level
-VISIBILITY_TOL = 0.1  # relative depth tolerance of the visibility re-solve (0.05 and 0.1 measured, EXPERIMENTS.md)
+VISIBILITY_TOL = 0.1  # relative depth tolerance of the visibility re-solve (H-VR)
 VISIBILITY_SIDE = 320  # long side of the visibility test's depth render (0: the query's own size; H-VS)
 
 

@@ -5,16 +5,15 @@ Render keypoints on a depth edge are left out (``max_depth_spread``; all are use
 without them). An iteration whose PnP has fewer than ``min_inliers`` inliers keeps the previous pose. Each
 iteration is recorded per query: ``iter_cam_from_world (I, 3, 4)``, ``iter_num_matches``, ``iter_num_inliers``,
 ``iter_accepted``. An iteration after one that was not accepted would render, match and solve at the same pose,
-exactly as it did: it is recorded as its copy, not run. Input poses come from poses.h5 (cameras included) or any hloc poses.txt with a query list,
-so the poses of other localizers can be refined too.
+exactly as it did: it is recorded as its copy, not run. Input poses come from poses.h5 (cameras included) or any
+hloc poses.txt with a query list, so the poses of other localizers can be refined too.
 
 A second start (``fallback``, another poses.h5 of the same queries: ``localize`` gives the first PnP's poses when
 refinement starts from the guided ones): a query none of whose iterations is accepted from its pose is refined
 again from the fallback's pose, when it has a different one, and the result of that start is kept if one of its
 iterations is accepted; a query with no pose starts from the fallback's (the query's attribute ``start`` says
 which: "poses" or "fallback"). A gross PnP failure sits at the edge of refinement's basin, where the render's SIFT
-inliers are about ``min_inliers``: on room111 a start 2.4 m off refined with 12 inliers and the guided pose 1 degree
-from it with 11 (EXPERIMENTS.md, "H-GM").
+inliers are about ``min_inliers`` (EXPERIMENTS.md, H-GM).
 """
 from __future__ import annotations
 

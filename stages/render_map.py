@@ -7,7 +7,7 @@ transforms.json, cameras.json, a synth folder; every 8th held out as training ho
 sampled over the scene (``orbit``: two spheres of cameras about an object, looking at its centre; ``inside``:
 positions in a room's free space, each looking in 12 directions; ``auto`` tells them apart by whether a camera
 at the scene's centre is surrounded by surfaces); with cameras, ``extra_views`` sampled views are added (views where
-no photo was taken: on a room's other path 40 -> 60 % within 5 cm/5 deg before refinement, EXPERIMENTS.md "H-RM").
+no photo was taken; EXPERIMENTS.md, H-RM).
 Sampled views keep world z up in the image, which matters to nothing downstream (SIFT is rotation invariant). Each
 render's OpenCV SIFT keypoints are lifted to 3D with its
 depth (leaving out depth edges and pixels of low opacity, as refine does) and stored with their descriptors and
@@ -189,7 +189,7 @@ def _small(cam):
 
 def camera_views(folder: Path, max_side: int) -> list[tuple[str, object, np.ndarray]]:
     """The training views of a scene folder, their cameras scaled to ``max_side`` on the long side (up or down:
-    SIFT finds about 9 times more points on a capture's 247-pixel views rendered at 640, EXPERIMENTS.md "H-RM")."""
+    a small capture's views rendered larger hold far more SIFT points; EXPERIMENTS.md, H-RM)."""
     from .data.scenes import load_scene_data
     from .geometry import scaled_camera
 

@@ -6,8 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-# OpenCV's contrastThreshold for refine. Its own 0.04 finds 5-12 keypoints on a render of a plain wall, under refine's
-# gate of 12 inliers; 0.01 finds 60-220 there (EXPERIMENTS.md, H-CT).
+# OpenCV's contrastThreshold for refine: its own 0.04 leaves plain walls under refine's gate of 12 inliers (H-CT).
 CONTRAST = 0.01
 
 
