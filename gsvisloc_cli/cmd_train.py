@@ -208,10 +208,20 @@ def _recipe_size(preset: str, model_config, train_set: dict, recorded: dict | No
                    "(--image-size overrides; localize queries the model at it)")
 
 
+def setting_value(text: str):
+    """A ``KEY=VALUE`` item's value: JSON (numbers, true/false, null, lists as tuples) or the plain string."""
+    import json
+
+    try:
+        value = json.loads(text)
+    except ValueError:
+        return text
+    return tuple(value) if isinstance(value, list) else value
+
+
 def _parse_settings(items: list[str]) -> tuple[dict, dict]:
     """``KEY=VALUE`` items -> (training settings, model settings); values are JSON (numbers, true/false, lists)
     or plain strings."""
-    import json
     from dataclasses import fields
 
     from stages.errors import InputError
@@ -225,12 +235,7 @@ def _parse_settings(items: list[str]) -> tuple[dict, dict]:
         key, sep, text = item.partition("=")
         if not sep:
             raise InputError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            value = json.loads(text)
-        except ValueError:
-            value = text
-        if isinstance(value, list):
-            value = tuple(value)
+        value = setting_value(text)
         if key in train_keys:
             out[0][key] = value
         elif key in model_keys:

@@ -31,27 +31,16 @@ LABELS = {"scene": "prep-gs", "scene_feats": "encode-scene", "render_map": "rend
 PREP = ("prep-gs", "encode-scene", "retry encode-scene", "render map build")  # once a scene
 
 
-def _parse_value(v: str):
-    low = v.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    if low == "none":
-        return None
-    for cast in (int, float):
-        try:
-            return cast(v)
-        except ValueError:
-            pass
-    return v
-
-
 def parse_variant(text: str) -> dict:
+    """``KEY=VALUE[,KEY=VALUE]`` -> LocalizeConfig fields, values read as ``gsvisloc train --set`` reads them."""
+    from gsvisloc_cli.cmd_train import setting_value
+
     out = {}
     for item in text.split(","):
         k, _, v = item.partition("=")
         if not k or not _:
             raise SystemExit(f"--variant {text!r}: expected KEY=VALUE[,KEY=VALUE]")
-        out[k.strip()] = _parse_value(v.strip())
+        out[k.strip()] = setting_value(v.strip())
     return out
 
 

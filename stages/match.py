@@ -210,8 +210,9 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
         raise InputError("has no anchor_features, which this model's fine level needs; rerun encode-scene", feats_path)
     samples = []  # per subsample: (first row, points, features, PE centre, PE extent, anchor features or None)
     ends = np.cumsum(sf["sample_sizes"])
-    sample_keys = [_sample_key(sf, k, a, b) for k, (a, b) in enumerate(zip(ends - sf["sample_sizes"], ends))]
+    sample_keys = []  # each sample's content key in the alignment cache
     for k, (a, b) in enumerate(zip(ends - sf["sample_sizes"], ends)):
+        sample_keys.append(_sample_key(sf, k, a, b))
         samples.append((int(a), torch.as_tensor(sf["points"][a:b], device=device),
                         torch.as_tensor(sf["features"][a:b], device=device),
                         torch.as_tensor(sf["pe_centre"][k], dtype=torch.float32, device=device),
