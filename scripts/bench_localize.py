@@ -102,8 +102,14 @@ def _warm_up() -> None:
     from stages.geometry import parse_camera
     from stages.raster import render
 
-    render(random_gaussians(64, 1, seed=0), parse_camera("PINHOLE 32 24 30 30 16 12"),
-           np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]]))
+    g, cam, pose = random_gaussians(64, 1, seed=0), parse_camera("PINHOLE 32 24 30 30 16 12"), \
+        np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]])
+    render(g, cam, pose)
+    try:
+        from stages.raster import render_depth_at
+    except ImportError:  # a tree from before it
+        return
+    render_depth_at(g, cam, pose, [[0, 0]])
 
 
 def _run_one(tree: Path, scene: Path, model: str, qset, out: Path, variant: dict) -> dict:

@@ -19,8 +19,11 @@ samples are scene_feats.h5's, taken as they are; matches_retry.h5), solved (pose
 "H-RT").
 
 Nothing is computed twice in one call: the guided match takes each query's alignment against the scene samples
-from the first match (:class:`stages.match.AlignCache`), the retry its samples from the first encoding, and
-refinement does not repeat an iteration that left the pose where it was. ``timing.json`` records the call's wall time:
+from the first match (:class:`stages.match.AlignCache`), the retry its samples from the first encoding and
+the matches of those samples (and the query's image encoding) from the first match, refinement the query's SIFT
+features from its first start (:data:`stages.matchers.sift.QUERY_FEATURES`), every stage the 3DGS that the one
+before it read (:func:`stages.gaussians.load_gaussians_shared`), and refinement does not repeat an iteration that
+left the pose where it was. ``timing.json`` records the call's wall time:
 the scene's one-off preparation (prep-gs, encode-scene, the render map) and the rest per query (EXPERIMENTS.md,
 "H-S2").
 
@@ -79,7 +82,8 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
     import time
 
     from . import match, pnp, refine
-    from .gaussians import resolve_scene_path
+    from .gaussians import clear_shared, resolve_scene_path
+    from .matchers.sift import QUERY_FEATURES
 
     t_start, prep = time.perf_counter(), []  # prep: seconds of the one-off scene preparation
     out = Path(out_dir)
@@ -127,6 +131,8 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
     if cfg.refine_iterations > 0 and cfg.retry_samples > 0 and oracle_gt is None and cfg.map == "network":
         _retry(cfg, p, src, queries, images, model, out, sfx, overwrite, step("retrying"), prep)
     match.ALIGNED.clear()  # kept for this call's guided match and retry only
+    QUERY_FEATURES.clear()  # and the queries' SIFT features, for refine's second start and the retry
+    clear_shared()  # and the 3DGS that its stages render
     p["poses_txt"] = final
     p["timing"] = _write_timing(out / f"timing{sfx}.json", len(match.select_shard(list(queries), shard)),
                                 time.perf_counter() - t_start, sum(prep))

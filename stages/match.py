@@ -63,13 +63,15 @@ class MatchConfig:
         return d
 
 
-ALIGN_CACHE_BYTES = 1 << 30  # alignments kept for the guided match (about 15 MB a query with the cpu preset)
+ALIGN_CACHE_BYTES = 1 << 30  # kept for the guided match and the retry (about 15 MB a query with the cpu preset)
 
 
 class AlignCache:
-    """Alignments (``net.align``'s output) of query images against the scene's samples, kept in this process so that
-    a query's guided match reuses its first match's (the same inputs give the same tensors; the guided pass only
-    changes the coarse pairs). Filled up to ``max_bytes``: the queries after that are aligned again."""
+    """What a query's match computed that a later match of it in this process needs again (the same inputs give the
+    same tensors): its image encoding, its alignments (``net.align``'s output) against each scene sample, which the
+    guided match reuses (it only changes the coarse pairs), and its plain matches against each sample, which the
+    retry reuses for the samples it shares with the first encoding. Filled up to ``max_bytes``: the queries after
+    that are computed again."""
 
     def __init__(self, max_bytes: int = ALIGN_CACHE_BYTES):
         self.max_bytes, self.bytes, self.items = max_bytes, 0, {}
@@ -85,7 +87,8 @@ class AlignCache:
 
         if key in self.items:
             return
-        n = sum(t.numel() * t.element_size() for t in aligned if isinstance(t, torch.Tensor))
+        n = sum(t.numel() * t.element_size() if isinstance(t, torch.Tensor) else t.nbytes
+                for t in aligned if isinstance(t, (torch.Tensor, np.ndarray)))
         if self.bytes + n <= self.max_bytes:
             self.items[key] = aligned
             self.bytes += n
@@ -199,11 +202,10 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     inputs = {"scene_features": {"path": str(feats_path.resolve()), "scene_id": sf["scene_id"],
                                  "model_id": sf["model_id"], "encoding": sf["encoding"],
                                  "sample_sizes": sf["sample_sizes"].tolist()},
-              "queries": {"count": len(names), "sha256": hashlib.sha256(
-                  "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
+              "queries": queries_input(queries, names)}
     priors, gaussians = {}, None
     if prior is not None:
-        from .pnp import visibility_depth
+        from .pnp import visible_points
 
         priors, gaussians = _load_prior(prior, prior_scene, sf["scene_id"], inputs)
     if net.uses_anchor_features and sf["anchor_features"] is None:
@@ -231,24 +233,33 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
             P = priors.get(name)
             pairs = [None] * len(samples)
             if P is not None:
-                depth = visibility_depth(gaussians, cam, P, config.visibility_side)
-                pairs = [guided_pairs(sf["points"][a:b], cam, P, depth, (W, H), config.visibility_tol, device)
+                seen = visible_points(gaussians, cam, P, sf["points"], config.visibility_tol, config.visibility_side)
+                pairs = [guided_pairs(sf["points"][a:b], cam, P, seen[a:b], (W, H), device)
                          for a, b in zip(ends - sf["sample_sizes"], ends)]
                 if not any(len(j) for _, j in pairs):  # the prior shows none of the points: matched as without it
                     P, pairs = None, [None] * len(samples)
             qkey = (model_id, _file_key(images / name), camera_to_text(cam), W, H, str(device))
+            plain_key = ("matches", config.threshold, net.fine.readout if net.fine is not None else None)
             with torch.no_grad():
-                encoded = None  # once per query, whatever the number of scene samples
+                encoded = ALIGNED.get(qkey)  # once per query, whatever the number of scene samples
                 for (first, points, feats, centre, extent, anchor), pr, skey in zip(samples, pairs, sample_keys):
-                    aligned = ALIGNED.get((*qkey, skey))
-                    if aligned is None:
-                        if encoded is None:
-                            encoded = net.image_encoder(x)
-                        aligned = net.align(x, points, feats, centre, extent, encoded)
-                        ALIGNED.put((*qkey, skey), aligned)
-                    out = net.match_aligned(aligned, points, threshold=config.threshold, anchor_SA=anchor, pairs=pr)
-                    parts.append((out["xy"].cpu().numpy(), out["points3d"].cpu().numpy(), out["mconf"].cpu().numpy(),
-                                  out["j"].cpu().numpy() + first, out["var"].cpu().numpy()))
+                    found = ALIGNED.get((*qkey, skey, *plain_key)) if pr is None else None
+                    if found is None:
+                        aligned = ALIGNED.get((*qkey, skey))
+                        if aligned is None:
+                            if encoded is None:
+                                encoded = net.image_encoder(x)
+                                ALIGNED.put(qkey, encoded)
+                            aligned = net.align(x, points, feats, centre, extent, encoded)
+                            ALIGNED.put((*qkey, skey), aligned)
+                        out = net.match_aligned(aligned, points, threshold=config.threshold, anchor_SA=anchor,
+                                                pairs=pr)
+                        found = (out["xy"].cpu().numpy(), out["points3d"].cpu().numpy(), out["mconf"].cpu().numpy(),
+                                 out["j"].cpu().numpy(), out["var"].cpu().numpy())
+                        if pr is None:
+                            ALIGNED.put((*qkey, skey, *plain_key), found)
+                    xy, X, score, j, var = found
+                    parts.append((xy, X, score, j + first, var))
             xy, X, score, ids, var = (np.concatenate(c) for c in zip(*parts))
             order = np.argsort(-score, kind="stable")  # pooled over the samples, highest score first
             sx, sy = w / W, h / H  # network pixels -> original pixels (edges at integers in both)
@@ -265,11 +276,20 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
     return output
 
 
+def queries_input(queries: dict, names: list[str]) -> dict:
+    """The ``queries`` entry of a matches file's inputs: how many of ``queries`` it matched, and a digest of their
+    names and cameras."""
+    from .geometry import camera_to_text
+
+    return {"count": len(names), "sha256": hashlib.sha256(
+        "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}
+
+
 def _load_prior(prior: str | Path, prior_scene: str | Path | None, scene_id: str, inputs: dict):
     """({name: cam_from_world (3, 4)} of the prior's localized queries, the full 3DGS) for guided matching; the
     prior and the 3DGS must be of this scene (their scene_id)."""
     from .artifacts import file_input, id_algorithm, open_h5, scene_digest
-    from .gaussians import load_gaussians, resolve_scene_path
+    from .gaussians import load_gaussians_shared, resolve_scene_path
     from .pnp import read_results
 
     if prior_scene is None:
@@ -286,19 +306,19 @@ def _load_prior(prior: str | Path, prior_scene: str | Path | None, scene_id: str
     inputs["prior"] = file_input(prior)
     inputs["prior_scene"] = file_input(src, scene_id)
     priors = {n: r["cam_from_world"] for n, r in read_results(prior).items() if r["success"]}
-    return priors, load_gaussians(src)
+    return priors, load_gaussians_shared(src)
 
 
-def guided_pairs(points_S3: np.ndarray, camera, cam_from_world_34: np.ndarray, depth_HW: np.ndarray,
-                 net_wh: tuple[int, int], rel_tol: float, device="cpu") -> tuple["torch.Tensor", "torch.Tensor"]:
-    """(cells i, points j) of guided matching: every point that ``depth_HW`` (rendered at the prior
-    ``cam_from_world``) shows, and the coarse cell of the network image its projection falls in."""
+def guided_pairs(points_S3: np.ndarray, camera, cam_from_world_34: np.ndarray, visible_S: np.ndarray,
+                 net_wh: tuple[int, int], device="cpu") -> tuple["torch.Tensor", "torch.Tensor"]:
+    """(cells i, points j) of guided matching: every point that the 3DGS shows at the prior ``cam_from_world``
+    (``visible_S``: :func:`stages.pnp.visible_points`), and the coarse cell of the network image its projection
+    falls in."""
     import torch
 
     from .geometry.cameras import project
-    from .pnp import visible_matches
 
-    j = np.flatnonzero(visible_matches(points_S3, camera, cam_from_world_34, depth_HW, rel_tol))
+    j = np.flatnonzero(visible_S)
     (W, H), wc, hc = net_wh, net_wh[0] // 8, net_wh[1] // 8
     uv, _ = project(camera, np.asarray(cam_from_world_34, np.float64), np.asarray(points_S3, np.float64)[j])
     cx = np.clip(np.floor(uv[:, 0] * W / camera.width / 8), 0, wc - 1).astype(np.int64)

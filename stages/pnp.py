@@ -25,8 +25,9 @@ training's ground truth makes (:func:`stages.data.gt.depth_agrees`). A network m
 does not see (behind a wall, outside the frame) to some cell; near their projection such matches are consistent
 enough to stay RANSAC inliers and pull the pose off. The depth render is the only use of the scene: no pixels are
 matched again (that is ``refine``). ``visibility_passes`` times, each from the latest pose; a re-solve that fails
-keeps the pose before it (EXPERIMENTS.md, "H-VR"). The depth is rendered at 320 px on the long side
-(``visibility_side``; a 640 x 480 render costs 2.5 times as much, and the test reads one depth per point: H-S2).
+keeps the pose before it (EXPERIMENTS.md, "H-VR"). The depth is that of a render at 320 px on the long side
+(``visibility_side``; H-S2), and only at the pixels the points fall in (:func:`stages.raster.render_depth_at`: the
+test reads one depth per point, so the rest of the image is not composited; H-SP).
 """
 from __future__ import annotations
 
@@ -128,24 +129,11 @@ def solve(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConf
     return PoseResult(True, "", m, n_in, M, mask)
 
 
-def visibility_depth(gaussians, camera, cam_from_world_34: np.ndarray, max_side: int = VISIBILITY_SIDE) -> np.ndarray:
-    """The z-depth the visibility test reads: ``camera``'s view rendered at ``max_side`` pixels on its long side
-    (0, or a camera no larger: its own size); :func:`visible_matches` takes it at any size."""
-    from .geometry.cameras import scaled_camera
-    from .raster import render
-
-    w, h = int(camera.width), int(camera.height)
-    if 0 < max_side < max(w, h):
-        s = max_side / max(w, h)
-        camera = scaled_camera(camera, max(1, round(w * s)), max(1, round(h * s)))
-    return render(gaussians, camera, cam_from_world_34).depth_HW
-
-
 def visible_matches(points3D_M3: np.ndarray, camera, cam_from_world_34: np.ndarray, depth_HW: np.ndarray,
                     rel_tol: float) -> np.ndarray:
     """(M,) bool: the points a z-depth render ``depth_HW`` of ``camera`` at ``cam_from_world`` shows (in front,
     inside the image through the full camera model, on the rendered surface within ``rel_tol``). The render may be
-    smaller than the camera (:func:`visibility_depth`): it is read through the camera resized to it."""
+    smaller than the camera: it is read through the camera resized to it."""
     from .data.gt import depth_agrees
     from .geometry.cameras import project, scaled_camera
 
@@ -164,6 +152,40 @@ def visible_matches(points3D_M3: np.ndarray, camera, cam_from_world_34: np.ndarr
     return vis
 
 
+def visible_points(gaussians, camera, cam_from_world_34: np.ndarray, points3D_M3: np.ndarray, rel_tol: float,
+                   max_side: int = VISIBILITY_SIDE) -> np.ndarray:
+    """:func:`visible_matches` against the z-depth of ``camera``'s view rendered at ``max_side`` pixels on its long
+    side (0, or a camera no larger: its own size), rendered only at the pixels that the test reads (the points'
+    pinhole projections into the render): (M,) bool."""
+    from .geometry.cameras import project, scaled_camera
+    from .raster import render_depth_at
+
+    M = np.asarray(cam_from_world_34, np.float64)[:3]
+    X = np.asarray(points3D_M3, np.float64)
+    Xc = X @ M[:, :3].T + M[:, 3]
+    uv, _ = project(camera, M, X)
+    inside = (Xc[:, 2] > 1e-2) & np.isfinite(uv).all(1)
+    inside[inside] &= ((uv[inside, 0] >= 0) & (uv[inside, 0] < camera.width) & (uv[inside, 1] >= 0)
+                       & (uv[inside, 1] < camera.height))
+    w, h = int(camera.width), int(camera.height)
+    dcam = camera
+    if 0 < max_side < max(w, h):
+        s = max_side / max(w, h)
+        dcam = scaled_camera(camera, max(1, round(w * s)), max(1, round(h * s)))
+    vis = np.zeros(len(X), bool)
+    Xi = Xc[inside]
+    if not len(Xi):
+        return vis
+    K = np.asarray(dcam.calibration_matrix(), np.float64)
+    pin = (Xi @ K.T)[:, :2] / Xi[:, 2:3]  # as stages.data.gt.depth_agrees reads the render
+    ij = np.clip(np.floor(pin).astype(np.int64), 0, [int(dcam.width) - 1, int(dcam.height) - 1])
+    flat, back = np.unique(ij[:, 1] * int(dcam.width) + ij[:, 0], return_inverse=True)
+    d = render_depth_at(gaussians, dcam, M, np.c_[flat % int(dcam.width), flat // int(dcam.width)])[back]
+    d = d.astype(np.float64)
+    vis[np.flatnonzero(inside)] = (d > 0) & (np.abs(Xi[:, 2] - d) <= rel_tol * d)
+    return vis
+
+
 def solve_visible(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConfig, gaussians) -> PoseResult:
     """:func:`solve`, then ``cfg.visibility_passes`` re-solves on the matches whose point ``gaussians`` (the full
     3DGS) show at the latest pose; masks stay over all M matches. A re-solve that fails ends the passes and keeps
@@ -173,8 +195,7 @@ def solve_visible(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg:
     for _ in range(cfg.visibility_passes):
         if not r.success:
             break
-        depth = visibility_depth(gaussians, camera, r.cam_from_world, cfg.visibility_side)
-        keep = visible_matches(X, camera, r.cam_from_world, depth, cfg.visibility_tol)
+        keep = visible_points(gaussians, camera, r.cam_from_world, X, cfg.visibility_tol, cfg.visibility_side)
         r2 = solve(kp[keep], X[keep], camera, cfg)
         if not r2.success:
             break
@@ -219,14 +240,14 @@ def run(config: PnPConfig, matches: str | Path, output: str | Path, poses_txt: s
         inputs = {"matches": file_input(matches)}
         gaussians = None
         if config.visibility_passes > 0:
-            from .gaussians import load_gaussians, resolve_scene_path
+            from .gaussians import load_gaussians_shared, resolve_scene_path
 
             src = resolve_scene_path(scene)
             if scene_digest(src, id_algorithm(scene_id)) != scene_id:
                 raise InputError(f"--scene {src} is not the scene these matches were made against "
                                  f"(their scene_id is {scene_id[:16]}...)", matches)
             inputs["scene_ply"] = file_input(src, scene_id)
-            gaussians = load_gaussians(src)
+            gaussians = load_gaussians_shared(src)
         with BatchWriter(output, "poses", config=config.to_json(), inputs=inputs, scene_id=scene_id,
                          model_id=None if model_id is None else str(model_id), overwrite=overwrite) as writer:
             todo = [n for n in names if n not in writer.done]

@@ -164,7 +164,7 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
     import h5py
 
     from .artifacts import BatchWriter, file_input, id_algorithm, open_h5, read_meta, scene_digest
-    from .gaussians import load_gaussians, resolve_scene_path
+    from .gaussians import load_gaussians_shared, resolve_scene_path
     from .geometry import camera_to_text, parse_camera, read_poses, read_queries
     from .images import read_query
     from .matchers import get_matcher
@@ -202,7 +202,7 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
         with open_h5(fallback, "poses", scene_id=scene_id):
             pass
         second = {n: r["cam_from_world"] for n, r in read_results(fallback).items() if r["success"]}
-    g = load_gaussians(src)
+    g = load_gaussians_shared(src)
     matcher = get_matcher(config.matcher, config.matcher_weights, sift_contrast=config.sift_contrast)
     inputs = {"poses": file_input(poses), "scene_ply": file_input(src, scene_id)}
     if fallback is not None:

@@ -472,7 +472,7 @@ def match_run(cfg: RenderMatchConfig, render_map: str | Path, queries: dict, ima
     from .artifacts import BatchWriter, file_input
     from .geometry import camera_to_text
     from .images import read_query
-    from .match import select_shard
+    from .match import queries_input, select_shard
     from .matchers.sift import SiftMatcher
 
     output, images = Path(output), Path(images)
@@ -481,8 +481,7 @@ def match_run(cfg: RenderMatchConfig, render_map: str | Path, queries: dict, ima
     sift = SiftMatcher(max_keypoints=cfg.max_keypoints, contrast=m["config"].get("sift_contrast", SIFT_CONTRAST))
     names = select_shard(list(queries), shard)
     inputs = {"render_map": file_input(render_map),
-              "queries": {"count": len(names), "sha256": hashlib.sha256(
-                  "".join(f"{n} {camera_to_text(queries[n])}\n" for n in names).encode()).hexdigest()}}
+              "queries": queries_input(queries, names)}
     config = {**cfg.to_json(), "matcher": "render_map", "map": m["config"], "guided": prior is not None}
     priors = {}
     if prior is not None:

@@ -25,6 +25,19 @@ def _private_hash_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("GSVISLOC_CACHE_DIR", str(tmp_path_factory.mktemp("hashcache")))
 
 
+@pytest.fixture(autouse=True)
+def _fresh_match_cache():
+    """No test takes another's encodings, alignments, matches, SIFT features or 3DGS from the in-process caches (a
+    test may patch the network or OpenCV, or rewrite a file, between two calls with the same inputs)."""
+    from stages import match
+    from stages.gaussians import clear_shared
+    from stages.matchers import sift
+
+    match.ALIGNED.clear()
+    sift.QUERY_FEATURES.clear()
+    clear_shared()
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

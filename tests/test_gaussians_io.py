@@ -126,3 +126,30 @@ def test_real_sh3_fixture():
     np.testing.assert_array_equal(g.sh_NK3[:, 1:, 0], np.stack([v[f"f_rest_{i}"] for i in range(15)], 1))
     np.testing.assert_array_equal(g.sh_NK3[:, 1:, 2], np.stack([v[f"f_rest_{30 + i}"] for i in range(15)], 1))
     assert 0.05 < g.opacities_N.mean() < 0.2  # the README's 0.12
+
+
+def test_the_shared_3dgs_is_read_once_read_only_and_again_when_the_file_changes(tmp_path, monkeypatch):
+    """Issue 50: localize's stages take the 3DGS that the stage before them read (one file read, not six); nobody can
+    change the shared arrays, and a rewritten file is read again."""
+    import os
+
+    from stages import gaussians as G
+
+    path = tmp_path / "s.ply"
+    write_ply(path, random_gaussians(500, 2, seed=1))
+    reads = []
+    real = G.load_gaussians
+    monkeypatch.setattr(G, "load_gaussians", lambda p: reads.append(p) or real(p))
+    a = G.load_gaussians_shared(path)
+    assert G.load_gaussians_shared(str(path)) is a and len(reads) == 1
+    fresh = real(path)
+    assert np.array_equal(a.means_N3, fresh.means_N3) and np.array_equal(a.sh_NK3, fresh.sh_NK3)
+    with pytest.raises(ValueError):
+        a.opacities_N[0] = 0.5
+    write_ply(path, random_gaussians(500, 2, seed=2))
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # another mtime even within one clock tick
+    b = G.load_gaussians_shared(path)
+    assert len(reads) == 2 and not np.array_equal(b.means_N3, a.means_N3)
+    G.clear_shared()
+    assert G.load_gaussians_shared(path) is not b and len(reads) == 3

@@ -308,7 +308,9 @@ def test_guided_pairs_are_the_cells_of_the_points_the_depth_shows():
                   [0.0, 0.0, -2.0],    # behind the camera
                   [5.0, 0.0, 2.0],     # u = 157: outside the image
                   [1.2, 0.9, 2.02]])   # (62, 46.5): network (31, 23.25) -> cell (3, 2) = 11; within the tolerance
-    i, j = match.guided_pairs(X, cam, P, depth, (32, 24), 0.05)
+    from stages.pnp import visible_matches
+
+    i, j = match.guided_pairs(X, cam, P, visible_matches(X, cam, P, depth, 0.05), (32, 24))
     assert j.tolist() == [0, 1, 5]
     assert i.tolist() == [6, 1, 11]
 
@@ -434,7 +436,8 @@ def test_the_guided_match_reuses_the_first_matchs_alignment_with_the_same_result
     monkeypatch.setattr(match, "ALIGNED", match.AlignCache())
     plain = match.run(match.MatchConfig(threshold=0.0), ply, qs, d / "images", model_path, tmp_path / "m.h5")
     feats = tmp_path / "m_scene_feats.h5"
-    assert len(match.ALIGNED.items) == 2 * len(encode_scene.load_features(feats)["sample_sizes"])
+    alignments = [k for k in match.ALIGNED.items if isinstance(k[-1], bytes)]  # (query..., sample key)
+    assert len(alignments) == 2 * len(encode_scene.load_features(feats)["sample_sizes"])
     with h5py.File(plain) as f:
         scene_id = str(f.attrs["scene_id"])
     prior = tmp_path / "prior.h5"
@@ -485,3 +488,40 @@ def test_encoding_more_samples_reuses_the_samples_already_encoded(tmp_path, scen
     other = encode_scene.run(encode_scene.EncodeConfig(samples=3, seed=5), scene_h5, model_path, tmp_path / "s5.h5",
                              reuse=two)  # another first seed: nothing to reuse
     assert len(calls) == 7 and not np.array_equal(encode_scene.load_features(other)["points"], a["points"])
+
+
+def test_matching_more_samples_reuses_the_plain_matches_of_the_samples_already_matched(tmp_path, scene, model_path,
+                                                                                       monkeypatch):
+    """Issue 50: the retry matches a query against an encoding whose first samples are the first match's; those
+    samples' matches and the query's image encoding come from the first match (kept in the process), and the
+    pooled matches are the same as when everything is recomputed."""
+    from stages.nets.model import GSVisLoc
+    from stages.nets.weights import load_inference_model
+
+    d, ply, _ = scene
+    qs = {n: parse_camera("PINHOLE 320 240 260 260 160 120") for n in ("a.png", "c.png")}
+    scene_h5 = prep_gs.run(prep_gs.PrepConfig(), ply, tmp_path / "scene.h5")
+    two = encode_scene.run(encode_scene.EncodeConfig(samples=2), scene_h5, model_path, tmp_path / "two.h5")
+    three = encode_scene.run(encode_scene.EncodeConfig(samples=3), scene_h5, model_path, tmp_path / "three.h5",
+                             reuse=two)
+    monkeypatch.setattr(match, "ALIGNED", match.AlignCache())
+    cfg = match.MatchConfig(threshold=0.0)
+    match.run(cfg, two, qs, d / "images", model_path, tmp_path / "m2.h5")
+    calls = {"image_encoder": [], "match_aligned": []}
+    orig = GSVisLoc.match_aligned
+    monkeypatch.setattr(GSVisLoc, "match_aligned",
+                        lambda self, *a, **k: calls["match_aligned"].append(1) or orig(self, *a, **k))
+    net, _ = load_inference_model(model_path, "cpu")  # the model match runs
+    hook = net.image_encoder.register_forward_hook(lambda *a: calls["image_encoder"].append(1))
+    cached = match.run(cfg, three, qs, d / "images", model_path, tmp_path / "m3.h5")
+    assert len(calls["match_aligned"]) == len(qs)  # only the third sample was matched
+    assert calls["image_encoder"] == []  # and the queries were not encoded again
+    monkeypatch.setattr(match, "ALIGNED", match.AlignCache(max_bytes=0))  # nothing kept: all computed again
+    fresh = match.run(cfg, three, qs, d / "images", model_path, tmp_path / "m3_fresh.h5")
+    hook.remove()
+    assert len(calls["match_aligned"]) == 4 * len(qs) and len(calls["image_encoder"]) == len(qs)
+    with h5py.File(cached) as a, h5py.File(fresh) as b:
+        for n in qs:
+            assert len(a[n]["keypoints"]) > 0
+            for k in ("keypoints", "points3D", "scores", "point_ids", "variance"):
+                assert np.array_equal(a[n][k][...], b[n][k][...]), (n, k)

@@ -358,3 +358,22 @@ def test_query_set_summary_metric_and_relative_to_depth_hand_computed():
     r = set_summary(m, 2.0)
     assert r["median_t"] == 4.0 and r["recall"] == 1 / 5 and r["recall_tight"] == 1 / 5  # a: 0.5 %, 0.5°
     assert r["far"] == 2 and r["far_silent"] == 0  # c: 75 %, d; no reasons given
+
+
+def test_the_visibility_test_reads_the_depth_render_it_does_not_make_whole(small_room, rng):
+    """Issue 50: visible_points renders the depth only at the pixels its points fall in, and says what the test
+    against the whole depth render (visible_matches) says, at the render's own size and at visibility_side, for
+    the points the view sees, those hidden behind the surface, behind the camera and outside the image."""
+    from stages.geometry.cameras import scaled_camera
+    from stages.raster import render
+
+    name, cam, M, g, kp, X = _seen_and_hidden(small_room, rng)
+    R, t = np.asarray(M)[:, :3], np.asarray(M)[:, 3]
+    centre = -R.T @ t
+    X = np.r_[X, [centre - 2.0 * R[2], centre + 50.0 * R[0] + R[2]]]  # behind the camera; far outside the frame
+    for side in (0, 160):
+        dcam = cam if side == 0 else scaled_camera(cam, 160, round(cam.height * 160 / cam.width))
+        want = pnp.visible_matches(X, cam, M, render(g, dcam, M).depth_HW, 0.05)
+        got = pnp.visible_points(g, cam, M, X, 0.05, side)
+        assert 100 < want.sum() < len(X) - 2 and not want[-2:].any()
+        assert np.array_equal(got, want), side

@@ -327,3 +327,32 @@ def test_depth_sort_is_a_stable_argsort(rng):
     for values in (rng.uniform(0.01, 50.0, 5000), np.repeat(rng.uniform(0.1, 3.0, 40), 25), np.zeros(0)):
         values = values.astype(np.float32)
         np.testing.assert_array_equal(argsort_positive(values), np.argsort(values, kind="stable"))
+
+
+@pytest.mark.parametrize("seed, camera, eye", [
+    (0, "PINHOLE 75 53 70 66 40.3 24.8", (0.3, -3.2, 0.6)),  # odd size: partial tiles at the right and bottom
+    (1, "SIMPLE_PINHOLE 64 48 50 32 24", (1.4, 0.5, 0.1)),    # inside the cloud
+])
+def test_depth_at_some_pixels_is_the_full_renders_there(seed, camera, eye):
+    """Issue 50: render_depth_at composites only the pixels asked for (PnP's visibility test reads one depth a
+    point) and gives the full render's depth there, at every border, empty pixels (0) and repeated pixels
+    included, in any order."""
+    from stages.errors import InputError
+    from stages.raster import render_depth_at
+
+    g = random_scene(seed, 500)
+    cam = parse_camera(camera)
+    pose = look_at(eye, (0.0, 0.0, 0.0), up=(0.2, 0.3, 1.0))
+    full = render(g, cam, pose, backend="cpu").depth_HW
+    w, h = cam.width, cam.height
+    rng = np.random.default_rng(seed)
+    pix = np.r_[np.c_[rng.integers(0, w, 300), rng.integers(0, h, 300)],
+                [[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [w - 1, h - 1], [w // 2, h - 1]]]
+    got = render_depth_at(g, cam, pose, pix, backend="cpu")
+    want = full[pix[:, 1], pix[:, 0]]
+    assert (want > 0).mean() > 0.3 and (seed or (want == 0).any())  # covered (and from outside, empty) pixels
+    assert np.array_equal(got == 0, want == 0)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=0)
+    assert render_depth_at(g, cam, pose, np.zeros((0, 2), int), backend="cpu").shape == (0,)
+    with pytest.raises(InputError, match="outside"):
+        render_depth_at(g, cam, pose, [[w, 0]], backend="cpu")

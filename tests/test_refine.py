@@ -328,3 +328,35 @@ def test_an_iteration_after_a_rejected_one_is_not_run_again(small_room, monkeypa
     out = refine.refine_query(g, rgb, cam, np.asarray(near.matrix()), refine.RefineConfig(iterations=3),
                               get_matcher("sift"))
     assert out["record"]["iter_accepted"] == [True] * 3 and len(renders) == 3
+
+
+def test_a_querys_sift_features_are_detected_once_in_a_process(small_room, tmp_path, monkeypatch):
+    """Issue 50: refine runs once for the first start and again for localize's retry; the query's SIFT features are
+    detected on the first and taken from the process's cache on the second (each render is still detected), and
+    the second run's poses are those of a run that detects everything."""
+    from stages.matchers import sift
+    from stages.pnp import read_results
+
+    gt = read_poses(small_room / "gt_test.txt")
+    names = sorted(gt)[:2]
+    poses = tmp_path / "start.txt"
+    write_poses(poses, perturb({n: gt[n] for n in names}, 3.0, 1.0))
+    queries = tmp_path / "q.txt"
+    queries.write_text("".join(line for line in (small_room / "queries_with_intrinsics.txt").read_text().splitlines(True)
+                               if line.split()[0] in names))
+    shapes = []
+    real = sift.SiftMatcher.detect
+    monkeypatch.setattr(sift.SiftMatcher, "detect", lambda self, rgb: shapes.append(rgb.shape) or real(self, rgb))
+    cfg = refine.RefineConfig(iterations=2)
+    args = (poses, small_room / "scene.ply", small_room / "images")
+    refine.run(cfg, *args, tmp_path / "a.h5", queries=queries)
+    first = len(shapes)
+    assert first == 2 * len(names) + len(names)  # a render an iteration, a query once
+    again = refine.run(cfg, *args, tmp_path / "b.h5", queries=queries)
+    assert len(shapes) - first == 2 * len(names)  # the renders only
+    sift.QUERY_FEATURES.clear()
+    fresh = refine.run(cfg, *args, tmp_path / "c.h5", queries=queries)
+    assert len(shapes) - first == 2 * len(names) + 3 * len(names)
+    a, b = read_results(again), read_results(fresh)
+    for n in names:
+        assert a[n]["success"] and np.array_equal(a[n]["cam_from_world"], b[n]["cam_from_world"])

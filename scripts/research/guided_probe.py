@@ -63,8 +63,7 @@ def run() -> None:
     from stages.nets.matching import mutual_nearest
     from stages.nets.model import prepare_scene
     from stages.nets.weights import load_model
-    from stages.pnp import VISIBILITY_TOL, PnPConfig, auto_max_error, solve, solve_visible
-    from stages.raster import render
+    from stages.pnp import VISIBILITY_TOL, PnPConfig, auto_max_error, solve, solve_visible, visible_points
     from stages.training.data import load_train_scene
 
     torch.set_num_threads(1)
@@ -111,9 +110,8 @@ def run() -> None:
                         for k in range(a.passes):
                             key = f"{prior_name}+guided_{score_name if r else 'cell'}_r{r}_pass{k + 1}"
                             if P is not None:
-                                depth = render(full, v.camera, P).depth_HW
-                                gi, gj = best_near(*guided_pairs(X, v.camera, P, depth, (W, H), VISIBILITY_TOL),
-                                                   score, wc, hc, r)
+                                seen = visible_points(full, v.camera, P, X, VISIBILITY_TOL, 0)
+                                gi, gj = best_near(*guided_pairs(X, v.camera, P, seen, (W, H)), score, wc, hc, r)
                                 rr = solve(loc(gi, gj), X[gj.numpy()], v.camera, pcfg) if len(gj) >= 4 else None
                                 P = rr.cam_from_world if rr is not None and rr.success else None
                             add(key, P, v)

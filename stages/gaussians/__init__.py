@@ -9,8 +9,8 @@ from .model import SH_C0, Gaussians, activate, deactivate, sh_degree_from_count
 from .ply import VertexTable, read_ply, write_ply
 from .splat import read_splat, write_splat
 
-__all__ = ["SH_C0", "Gaussians", "VertexTable", "activate", "deactivate", "load_gaussians", "read_ply",
-           "read_splat", "resolve_scene_path", "sh_degree_from_count", "write_ply", "write_splat"]
+__all__ = ["SH_C0", "Gaussians", "VertexTable", "activate", "deactivate", "load_gaussians", "load_gaussians_shared",
+           "read_ply", "read_splat", "resolve_scene_path", "sh_degree_from_count", "write_ply", "write_splat"]
 
 
 def resolve_scene_path(path: str | Path) -> Path:
@@ -67,3 +67,29 @@ def load_gaussians(path: str | Path) -> Gaussians:
     out = g.subset(ok)
     out.notes.append(f"left out {int((~ok).sum()):,} non-finite or degenerate Gaussians")
     return out
+
+
+_SHARED: dict = {}
+
+
+def load_gaussians_shared(path: str | Path) -> Gaussians:
+    """:func:`load_gaussians`, kept in this process for the next stage that reads the same file (``localize``'s PnP,
+    guided match, refinement and retry each render the scene), one scene at a time; its arrays are read-only, so
+    that no reader can change what the next one gets. :func:`clear_shared` lets it go."""
+    import numpy as np
+
+    path = resolve_scene_path(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    if key not in _SHARED:
+        _SHARED.clear()
+        g = load_gaussians(path)
+        for value in vars(g).values():
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+        _SHARED[key] = g
+    return _SHARED[key]
+
+
+def clear_shared() -> None:
+    _SHARED.clear()

@@ -10,6 +10,30 @@ import numpy as np
 CONTRAST = 0.01
 
 
+class FeatureCache:
+    """Query images' SIFT features by image content, up to ``max_bytes`` (then the oldest go first)."""
+
+    def __init__(self, max_bytes: int = 256 << 20):
+        self.max_bytes, self.bytes, self.items = max_bytes, 0, {}
+
+    def get(self, key):
+        return self.items.get(key)
+
+    def clear(self) -> None:
+        self.bytes, self.items = 0, {}
+
+    def put(self, key, value: tuple[np.ndarray, np.ndarray]) -> None:
+        if key in self.items:
+            return
+        self.items[key] = value
+        self.bytes += sum(a.nbytes for a in value)
+        while self.bytes > self.max_bytes:
+            self.bytes -= sum(a.nbytes for a in self.items.pop(next(iter(self.items))))
+
+
+QUERY_FEATURES = FeatureCache()
+
+
 @dataclass
 class SiftMatcher:
     max_keypoints: int = 4000
@@ -32,14 +56,17 @@ class SiftMatcher:
         return np.array([k.pt for k in kps], np.float32) + 0.5, desc.astype(np.float32)
 
     def _detect_first(self, rgb_HW3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`detect`, remembered for the last image: refine matches one query to a render per iteration."""
+        """:meth:`detect`, remembered in this process by the image's content: refine matches one query to a render
+        per iteration, and ``localize`` refines a query again from a second start and in its retry."""
         import hashlib
 
         a = np.ascontiguousarray(rgb_HW3)
-        key = (a.shape, str(a.dtype), hashlib.blake2b(a.data, digest_size=16).digest())
-        if getattr(self, "_first", (None,))[0] != key:
-            self._first = (key, self.detect(a))
-        return self._first[1]
+        key = (self.max_keypoints, self.contrast, a.shape, str(a.dtype), hashlib.blake2b(a.data, digest_size=16).digest())
+        found = QUERY_FEATURES.get(key)
+        if found is None:
+            found = self.detect(a)
+            QUERY_FEATURES.put(key, found)
+        return found
 
     def __call__(self, rgb0: np.ndarray, rgb1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         k0, d0 = self._detect_first(rgb0)

@@ -103,4 +103,23 @@ def render(g, camera, cam_from_world, background=(0.0, 0.0, 0.0), backend: str =
     return RenderOutput(rgb_HW3=rgb, alpha_HW=alpha, depth_HW=depth, depth_acc_HW=depth_acc, notes=notes)
 
 
-__all__ = ["BACKENDS", "RenderOutput", "camera_intrinsics", "pose_matrix", "render"]
+def render_depth_at(g, camera, cam_from_world, pixels_M2: np.ndarray, backend: str = "auto") -> np.ndarray:
+    """:func:`render`'s ``depth_HW`` at the integer pixels ``pixels_M2`` (x, y, inside the camera's image) only, (M,)
+    float32: on the CPU composited at those pixels alone, with the same values (a test that reads a few pixels of a
+    depth render, like PnP's visibility test, no longer pays for the whole image)."""
+    if backend not in BACKENDS:
+        raise InputError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    pix = np.asarray(pixels_M2, np.int64).reshape(-1, 2)
+    if backend == "gsplat" or (backend == "auto" and _cuda_gsplat()):
+        return render(g, camera, cam_from_world, backend=backend).depth_HW[pix[:, 1], pix[:, 0]]
+    from .cpu import depth_at_cpu
+
+    K, width, height, _ = camera_intrinsics(camera)
+    if len(pix) and not ((pix >= 0).all() and (pix[:, 0] < width).all() and (pix[:, 1] < height).all()):
+        raise InputError(f"render_depth_at: pixels outside the {width}x{height} image")
+    R, t = pose_matrix(cam_from_world)
+    alpha, depth_acc = depth_at_cpu(g, K, R, t, width, height, pix)
+    return np.divide(depth_acc, alpha, out=np.zeros_like(depth_acc), where=alpha > 0)
+
+
+__all__ = ["BACKENDS", "RenderOutput", "camera_intrinsics", "pose_matrix", "render", "render_depth_at"]

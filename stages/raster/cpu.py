@@ -68,3 +68,20 @@ def render_cpu(g, K_33: np.ndarray, Rcw_33: np.ndarray, tcw_3: np.ndarray, width
     kernels.composite(p.offsets_T, p.ids_I, p.xy_N2, p.conic_N3, p.opac_N, p.rgb_N3, p.depth_N, int(width),
                       int(height), p.tiles_x, _f32(background_3), rgb, alpha, depth_acc)
     return rgb, alpha, depth_acc
+
+
+def depth_at_cpu(g, K_33: np.ndarray, Rcw_33: np.ndarray, tcw_3: np.ndarray, width: int, height: int,
+                 pixels_M2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(alpha (M,), accumulated depth (M,)) float32 of :func:`render_cpu` at the integer pixels ``pixels_M2`` (x, y)
+    only: the same projection and tile lists, composited at those pixels (:func:`kernels.composite_depth_at`)."""
+    p = project_and_bin(g, K_33, Rcw_33, tcw_3, width, height)
+    pix = np.ascontiguousarray(pixels_M2, np.int64).reshape(-1, 2)
+    tile = (pix[:, 1] // kernels.TILE) * p.tiles_x + pix[:, 0] // kernels.TILE
+    order = np.argsort(tile, kind="stable")
+    qstart = np.searchsorted(tile[order], np.arange(p.tiles_x * p.tiles_y + 1))
+    alpha, depth_acc = np.empty(len(pix), np.float32), np.empty(len(pix), np.float32)
+    kernels.composite_depth_at(p.offsets_T, p.ids_I, p.xy_N2, p.conic_N3, p.opac_N, p.depth_N, int(width),
+                               int(height), p.tiles_x, qstart, np.ascontiguousarray(pix[order]), alpha, depth_acc)
+    out_a, out_d = np.empty_like(alpha), np.empty_like(depth_acc)
+    out_a[order], out_d[order] = alpha, depth_acc
+    return out_a, out_d

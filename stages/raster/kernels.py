@@ -283,3 +283,72 @@ def composite(offsets_T, ids_I, xy_N2, conic_N3, opac_N, rgb_N3, depth_N, width,
                 rgb_HW3[py, px, 2] = C[p, 2] + t * bg_3[2]
                 alpha_HW[py, px] = np.float32(1.0) - t
                 depth_acc_HW[py, px] = C[p, 3]
+
+
+@njit(parallel=True, cache=True, fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
+def composite_depth_at(offsets_T, ids_I, xy_N2, conic_N3, opac_N, depth_N, width, height, tiles_x, qstart_T,
+                       qpix_Q2, alpha_Q, depth_acc_Q):
+    """:func:`composite`'s alpha and accumulated depth at some pixels only: ``qpix_Q2`` (x, y), grouped by tile
+    (tile t's are rows ``qstart_T[t]:qstart_T[t + 1]``). Each pixel goes through the same Gaussians, tests and
+    arithmetic as in :func:`composite`, so that its values are that render's (writes the ``*_Q`` outputs)."""
+    num_tiles = offsets_T.shape[0] - 1
+    alpha_min = np.float32(ALPHA_MIN)
+    alpha_max = np.float32(ALPHA_MAX)
+    t_min = np.float32(T_MIN)
+    half = np.float32(0.5)
+    for tile in prange(num_tiles):
+        q0, q1 = qstart_T[tile], qstart_T[tile + 1]
+        n = q1 - q0
+        if n == 0:
+            continue
+        x0 = (tile % tiles_x) * TILE
+        y0 = (tile // tiles_x) * TILE
+        x1 = min(x0 + TILE, width)
+        y1 = min(y0 + TILE, height)
+        T = np.ones(n, np.float32)
+        Cz = np.zeros(n, np.float32)
+        done = np.zeros(n, np.bool_)
+        n_done = 0
+        for idx in range(offsets_T[tile], offsets_T[tile + 1]):
+            g = ids_I[idx]
+            u, v = xy_N2[g, 0], xy_N2[g, 1]
+            ca, cb, cc = conic_N3[g, 0], conic_N3[g, 1], conic_N3[g, 2]
+            o = opac_N[g]
+            r2 = 2.0 * math.log(float(o) / ALPHA_MIN)
+            det = float(ca) * float(cc) - float(cb) * float(cb)
+            ex, ey = 1e30, 1e30
+            if det > 0.0:
+                ex, ey = min(math.sqrt(r2 * cc / det), 1e30), min(math.sqrt(r2 * ca / det), 1e30)
+            bx0 = int(math.floor(max(u - ex - 1.5, x0)))
+            bx1 = int(math.floor(min(u + ex + 0.5, x1 - 1))) + 1
+            by0 = int(math.floor(max(v - ey - 1.5, y0)))
+            by1 = int(math.floor(min(v + ey + 0.5, y1 - 1))) + 1
+            power_min = np.float32(-0.5 * r2 - 1e-3)
+            z = depth_N[g]
+            for q in range(n):
+                if done[q]:
+                    continue
+                px, py = qpix_Q2[q0 + q, 0], qpix_Q2[q0 + q, 1]
+                if px < bx0 or px >= bx1 or py < by0 or py >= by1:
+                    continue
+                dy = v - (np.float32(py) + half)
+                dx = u - (np.float32(px) + half)
+                power = -half * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+                if power > 0 or power < power_min:
+                    continue
+                alpha = min(alpha_max, o * math.exp(power))
+                if alpha < alpha_min:
+                    continue
+                t_next = T[q] * (np.float32(1.0) - alpha)
+                if t_next < t_min:
+                    done[q] = True
+                    n_done += 1
+                    continue
+                wgt = alpha * T[q]
+                Cz[q] += z * wgt
+                T[q] = t_next
+            if n_done == n:
+                break
+        for q in range(n):
+            alpha_Q[q0 + q] = np.float32(1.0) - T[q]
+            depth_acc_Q[q0 + q] = Cz[q]
