@@ -436,7 +436,7 @@ def test_the_guided_match_reuses_the_first_matchs_alignment_with_the_same_result
     monkeypatch.setattr(match, "ALIGNED", match.AlignCache())
     plain = match.run(match.MatchConfig(threshold=0.0), ply, qs, d / "images", model_path, tmp_path / "m.h5")
     feats = tmp_path / "m_scene_feats.h5"
-    alignments = [k for k in match.ALIGNED.items if isinstance(k[-1], bytes)]  # (query..., sample key)
+    alignments = [k for k in match.ALIGNED.items if isinstance(k[-1], bytes) and len(k) > 3]  # (query..., sample)
     assert len(alignments) == 2 * len(encode_scene.load_features(feats)["sample_sizes"])
     with h5py.File(plain) as f:
         scene_id = str(f.attrs["scene_id"])

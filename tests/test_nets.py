@@ -521,6 +521,27 @@ def test_scene_self_attention_runs_once_for_views_that_share_the_scene_with_the_
     torch.testing.assert_close(g1, g0)
 
 
+@pytest.mark.parametrize("shared", [True, False])
+def test_a_scenes_tokens_computed_once_align_every_image_as_before(shared):
+    """Issue 50: the scene's part of the alignment (its tokens through the first self layer) depends on the scene
+    alone; computed once and given to align, every image's alignment is exactly the one align computes itself."""
+    net = make(small(preset("cpu")).with_(attn_shared=shared))
+    torch.manual_seed(1)
+    pts, feats = torch.randn(50, 3), torch.randn(50, net.cfg.coarse_dim)
+    centre, extent = torch.zeros(3), 2.0
+    with torch.no_grad():
+        tokens = net.scene_tokens(pts, feats, centre, extent)
+        for seed in (2, 3):
+            x = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(seed))
+            plain = net.align(x, pts, feats, centre, extent)
+            given = net.align(x, pts, feats, centre, extent, scene_tokens=tokens)
+            for a, b in zip(plain, given):
+                if isinstance(a, torch.Tensor):
+                    assert torch.equal(a, b)
+                else:
+                    assert a == b
+
+
 @pytest.mark.parametrize("name", ["cpu", "paper"])
 def test_block_shapes_for_presets(name):
     cfg = small(preset(name))

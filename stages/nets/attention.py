@@ -115,9 +115,18 @@ class Aligner(nn.Module):
         self.layers = nn.ModuleList(AttentionLayer(dim, heads, k) for k in kinds)
         self.layers3d = None if shared else nn.ModuleList(AttentionLayer(dim, heads, k) for k in kinds)
 
-    def forward(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def scene_self(self, pts_BSC: torch.Tensor) -> torch.Tensor:
+        """The scene stream after the first (self) layer: it depends on the scene alone, so that a scene's is
+        computed once for every image aligned with it (:meth:`forward`'s ``scene_self``)."""
+        return _self_once((self.layers3d or self.layers)[0], pts_BSC)
+
+    def forward(self, img_BLC: torch.Tensor, pts_BSC: torch.Tensor | None,
+                scene_self: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``scene_self``: :meth:`scene_self` of the scene tokens, given instead of them (``pts_BSC`` None)."""
         for i, (layer, layer3d) in enumerate(zip(self.layers, self.layers3d or self.layers)):
-            if i % 2 == 0:  # self
+            if i == 0 and scene_self is not None:
+                img_BLC, pts_BSC = layer(img_BLC, img_BLC), scene_self
+            elif i % 2 == 0:  # self
                 img_BLC, pts_BSC = layer(img_BLC, img_BLC), _self_once(layer3d, pts_BSC)
             else:  # cross: both sides read the other's features from before this layer
                 img_BLC, pts_BSC = layer(img_BLC, pts_BSC), layer3d(pts_BSC, img_BLC)

@@ -228,10 +228,19 @@ class GSVisLoc(nn.Module):
         a = t["anchor_ids"]
         return t["points"][0][a], self.scene_proj(f), (f1[a] if self.uses_anchor_features else None)
 
+    def scene_tokens(self, points_S3: torch.Tensor, feats_SC: torch.Tensor, centre_3: torch.Tensor,
+                     extent: float) -> torch.Tensor | None:
+        """The part of :meth:`align` that depends on the scene alone (its tokens through the first self layer),
+        (1, S, C), for :meth:`align`'s ``scene_tokens``; None without an aligner."""
+        if self.aligner is None:
+            return None
+        return self.aligner.scene_self((feats_SC + self.point_pe(points_S3, centre_3, extent))[None])
+
     def align(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
-              centre_3: torch.Tensor, extent: float, image_features=None):
+              centre_3: torch.Tensor, extent: float, image_features=None, scene_tokens: torch.Tensor | None = None):
         """-> aligned image tokens (B, L, C), scene tokens (B, S, C), fine map (B, C_f, H/2, W/2) or None (coarse
-        only), coarse width. ``image_features``: ``image_encoder(image_B3HW)`` if already computed."""
+        only), coarse width. ``image_features``: ``image_encoder(image_B3HW)`` if already computed;
+        ``scene_tokens``: :meth:`scene_tokens` of this scene if already computed (one scene, many images)."""
         B = image_B3HW.shape[0]
         # (B, C, H/8, W/8), (B, C_f, H/2, W/2)
         coarse, fine = self.image_encoder(image_B3HW) if image_features is None else image_features
@@ -243,8 +252,11 @@ class GSVisLoc(nn.Module):
             # unrelated codes that no layer is left to reconcile
             return coarse.flatten(2).transpose(1, 2), feats_SC[None].expand(B, -1, -1), fine, wc
         img = (coarse + sine_encoding_2d(coarse.shape[1], hc, wc, coarse.device)[None]).flatten(2).transpose(1, 2)
-        pts = (feats_SC + self.point_pe(points_S3, centre_3, extent))[None].expand(B, -1, -1)  # (B, S, C)
-        img, pts = self.aligner(img, pts)  # (B, L, C), (B, S, C)
+        if scene_tokens is not None:
+            img, pts = self.aligner(img, None, scene_self=scene_tokens.expand(B, -1, -1))
+        else:
+            pts = (feats_SC + self.point_pe(points_S3, centre_3, extent))[None].expand(B, -1, -1)  # (B, S, C)
+            img, pts = self.aligner(img, pts)  # (B, L, C), (B, S, C)
         return img, pts, fine, wc
 
     def forward(self, image_B3HW: torch.Tensor, points_S3: torch.Tensor, feats_SC: torch.Tensor,
