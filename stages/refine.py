@@ -8,10 +8,12 @@ iteration is recorded per query: ``iter_cam_from_world (I, 3, 4)``, ``iter_num_m
 exactly as it did: it is recorded as its copy, not run. Input poses come from poses.h5 (cameras included) or any
 hloc poses.txt with a query list, so the poses of other localizers can be refined too.
 
-A second start (``fallback``, another poses.h5 of the same queries: ``localize`` gives the first PnP's poses when
-refinement starts from the guided ones): a query none of whose iterations is accepted from its pose is refined
-again from the fallback's pose, when it has a different one, and the result of that start is kept if one of its
-iterations is accepted; a query with no pose starts from the fallback's (the query's attribute ``start`` says
+A refined pose is verified when its last iteration was accepted; when the iteration after the last accepted one
+was rejected, the render at the pose that iteration reached refuted it, and the query is unverified with that reason
+(:func:`confirmed`; EXPERIMENTS.md, H-RV). A second start (``fallback``, another poses.h5 of the same queries:
+``localize`` gives the first PnP's poses when refinement starts from the guided ones): a query not verified from its
+pose is refined again from the fallback's pose, when it has a different one, and the result of that start is kept
+if it is verified; a query with no pose starts from the fallback's (the query's attribute ``start`` says
 which: "poses" or "fallback"). A gross PnP failure sits at the edge of refinement's basin, where the render's SIFT
 inliers are about ``min_inliers`` (EXPERIMENTS.md, H-GM).
 """
@@ -137,6 +139,20 @@ def refine_query(g, rgb_HW3: np.ndarray, camera, pose_34: np.ndarray, cfg: Refin
     return {"pose": pose, "last": last, "record": record, "matches": matches}
 
 
+def last_accepted(record: dict) -> int:
+    """The index of the last accepted iteration of a query's record (-1: none)."""
+    acc = record["iter_accepted"]
+    return max((i for i, a in enumerate(acc) if a), default=-1)
+
+
+def confirmed(record: dict) -> bool:
+    """Whether a start's refinement holds: an iteration was accepted, and the render at the pose it reached did not
+    refute it (the iteration after the last accepted one, when there is one, rendered there and found fewer than
+    ``min_inliers``: the pose moved somewhere that the query does not show; EXPERIMENTS.md, H-RV)."""
+    last = last_accepted(record)
+    return last >= 0 and last == len(record["iter_accepted"]) - 1
+
+
 def write_viz(viz_dir: Path, name: str, g, rgb_HW3: np.ndarray, camera, pose0_34, out: dict, background) -> None:
     """``DIR/<name stem>_matches.png`` (the last accepted iteration's matches coloured by reprojection error under
     the final pose) and ``DIR/<name>_strip.png`` (query | render at the input pose | render at the refined pose)."""
@@ -227,10 +243,10 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                 rgb = read_query(images / name, cam, config.max_image_pixels)
                 out = refine_query(g, rgb, cam, pose0, config, matcher)
                 alt = second.get(name) if begun == "poses" else None
-                if not any(out["record"]["iter_accepted"]) and alt is not None and \
+                if not confirmed(out["record"]) and alt is not None and \
                         not np.allclose(np.asarray(alt)[:3], np.asarray(pose0, np.float64)[:3]):
                     out2 = refine_query(g, rgb, cam, alt, config, matcher)
-                    if any(out2["record"]["iter_accepted"]):
+                    if confirmed(out2["record"]):
                         out, pose0, begun = out2, alt, "fallback"
                 if viz_dir is not None:
                     write_viz(Path(viz_dir), name, g, rgb, cam, np.asarray(pose0, np.float64)[:3], out,
@@ -244,10 +260,12 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                       "iter_num_matches": np.asarray(rec["iter_num_matches"], np.int64),
                       "iter_num_inliers": np.asarray(rec["iter_num_inliers"], np.int64),
                       "iter_accepted": np.asarray(rec["iter_accepted"], bool)}
-                reason = "" if any(rec["iter_accepted"]) else (
+                reason = "" if confirmed(rec) else (
                     f"unverified: no iteration improved (the render at the pose gave at most "
                     f"{max(rec['iter_num_inliers'], default=0)} SIFT inliers, {config.min_inliers} needed); the input "
-                    "pose is kept")
+                    "pose is kept") if not any(rec["iter_accepted"]) else (
+                    f"unverified: the render at the refined pose gave {rec['iter_num_inliers'][last_accepted(rec) + 1]} "
+                    f"SIFT inliers ({config.min_inliers} needed)")
                 writer.add(name, ds, {**attrs, "reason": reason, **({"start": begun} if fallback is not None else {})})
             if progress:
                 progress(done, len(todo))

@@ -360,3 +360,50 @@ def test_a_querys_sift_features_are_detected_once_in_a_process(small_room, tmp_p
     a, b = read_results(again), read_results(fresh)
     for n in names:
         assert a[n]["success"] and np.array_equal(a[n]["cam_from_world"], b[n]["cam_from_world"])
+
+
+def test_confirmed_needs_the_last_iteration_accepted():
+    """H-RV: a start holds when its last iteration was accepted; an accepted iteration followed by a rejected one
+    (the render at the pose it reached refuted it) does not, nor does a start with none accepted."""
+    rec = lambda *acc: {"iter_accepted": list(acc)}
+    assert refine.confirmed(rec(True, True, True)) and refine.confirmed(rec(True))
+    assert not refine.confirmed(rec(True, False, False)) and not refine.confirmed(rec(True, True, False))
+    assert not refine.confirmed(rec(False, False, False)) and not refine.confirmed(rec())
+    assert refine.last_accepted(rec(True, True, False)) == 1 and refine.last_accepted(rec(False)) == -1
+
+
+def test_a_pose_whose_render_matches_nothing_is_not_verified(small_room, tmp_path, monkeypatch):
+    """H-RV: an iteration accepted at a pose where the render shows nothing of the query (here its solve is sent 5 m
+    off, as a false match set at the gate of 12 inliers did on room115's test/024) leaves the query unverified,
+    with the next iteration's inliers as the reason, and localize's verified() says so."""
+    from stages import localize
+    from stages.pnp import PoseResult, read_results
+
+    gt = read_poses(small_room / "gt_test.txt")
+    name = sorted(gt)[0]
+    poses = tmp_path / "start.txt"
+    write_poses(poses, perturb({name: gt[name]}, 3.0, 1.0))
+    queries = tmp_path / "q.txt"
+    queries.write_text("".join(line for line in (small_room / "queries_with_intrinsics.txt").read_text()
+                               .splitlines(True) if line.split()[0] == name))
+    args = (poses, small_room / "scene.ply", small_room / "images")
+    honest = read_results(refine.run(refine.RefineConfig(), *args, tmp_path / "a.h5", queries=queries))[name]
+    assert localize.verified(honest)
+    real, sent = refine.solve, []
+
+    def first_sent_far(kp, X, cam, cfg):
+        r = real(kp, X, cam, cfg)
+        if r.success and not sent:
+            sent.append(1)
+            M = r.cam_from_world.copy()
+            M[:, 3] += [0.0, 0.0, -5.0]  # the scene 5 m further off: nothing of the query in view
+            return PoseResult(True, "", r.num_matches, r.num_inliers, M, r.inlier_mask)
+        return r
+
+    monkeypatch.setattr(refine, "solve", first_sent_far)
+    res = read_results(refine.run(refine.RefineConfig(), *args, tmp_path / "b.h5", queries=queries))[name]
+    with h5py.File(tmp_path / "b.h5") as f:
+        assert f[name]["iter_accepted"][...].tolist() == [True, False, False]
+        after = int(f[name]["iter_num_inliers"][1])
+    assert res["success"] and not localize.verified(res) and after < 12
+    assert res["reason"] == f"unverified: the render at the refined pose gave {after} SIFT inliers (12 needed)"
