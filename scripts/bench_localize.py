@@ -105,6 +105,10 @@ def _warm_up() -> None:
     g, cam, pose = random_gaussians(64, 1, seed=0), parse_camera("PINHOLE 32 24 30 30 16 12"), \
         np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]])
     render(g, cam, pose)
+    for a in vars(g).values():  # localize's stages render a shared, read-only 3DGS: numba's other signature
+        if isinstance(a, np.ndarray):
+            a.setflags(write=False)
+    render(g, cam, pose)
     try:
         from stages.raster import render_depth_at
     except ImportError:  # a tree from before it

@@ -55,7 +55,6 @@ class LocalizeConfig:
     refine_iterations: int = 3   # 0: no refinement
     pnp_max_error: float | None = None  # None: pnp's auto threshold
     visibility_passes: int = 2  # pnp's re-solves on the matches the scene shows at the pose (0: off)
-    guided_visibility_passes: int | None = None  # the guided PnP's (None: visibility_passes)
     refine_max_error: float = 4.0
     threshold: float | None = None
     image_width: int | None = None   # network input (None: the model's)
@@ -117,7 +116,7 @@ def run(cfg: LocalizeConfig, scene: str | Path, queries: dict, images: str | Pat
             p["matches_guided"] = match.run(_match_config(cfg), p["scene_features"], queries, images, model,
                                             out / f"matches_guided{sfx}.h5", overwrite=overwrite, shard=shard,
                                             progress=step("guided matching"), prior=p["poses"], prior_scene=src)
-        p["poses_guided"] = start = pnp.run(_pnp_config(cfg, guided=True), p["matches_guided"],
+        p["poses_guided"] = start = pnp.run(pnp_cfg, p["matches_guided"],
                                             out / f"poses_guided{sfx}.h5", out / f"poses_guided{sfx}.txt",
                                             overwrite=overwrite, progress=step("guided pnp"), scene=src)
     final = out / f"poses{sfx}.txt"
@@ -158,12 +157,10 @@ def read_timing(path: str | Path) -> dict:
     return json.loads(Path(path).read_text())
 
 
-def _pnp_config(cfg: LocalizeConfig, guided: bool = False):
+def _pnp_config(cfg: LocalizeConfig):
     from .pnp import PnPConfig
 
-    passes = cfg.guided_visibility_passes if guided and cfg.guided_visibility_passes is not None else \
-        cfg.visibility_passes
-    return PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=passes)
+    return PnPConfig(max_error=cfg.pnp_max_error, visibility_passes=cfg.visibility_passes)
 
 
 def _refine_config(cfg: LocalizeConfig):

@@ -252,11 +252,9 @@ def run(config: MatchConfig, scene: str | Path, queries: dict, images: str | Pat
                                 ALIGNED.put(qkey, encoded)
                             tokens = ALIGNED.get((model_id, str(device), skey))  # the scene's part, any query
                             if tokens is None:
-                                tokens = net.scene_tokens(points, feats, centre, extent)
-                                ALIGNED.put((model_id, str(device), skey), (tokens,))
-                            else:
-                                tokens = tokens[0]
-                            aligned = net.align(x, points, feats, centre, extent, encoded, scene_tokens=tokens)
+                                tokens = (net.scene_tokens(points, feats, centre, extent),)
+                                ALIGNED.put((model_id, str(device), skey), tokens)
+                            aligned = net.align(x, points, feats, centre, extent, encoded, scene_tokens=tokens[0])
                             ALIGNED.put((*qkey, skey), aligned)
                         out = net.match_aligned(aligned, points, threshold=config.threshold, anchor_SA=anchor,
                                                 pairs=pr)

@@ -129,13 +129,10 @@ def solve(points2D_M2: np.ndarray, points3D_M3: np.ndarray, camera, cfg: PnPConf
     return PoseResult(True, "", m, n_in, M, mask)
 
 
-def visible_matches(points3D_M3: np.ndarray, camera, cam_from_world_34: np.ndarray, depth_HW: np.ndarray,
-                    rel_tol: float) -> np.ndarray:
-    """(M,) bool: the points a z-depth render ``depth_HW`` of ``camera`` at ``cam_from_world`` shows (in front,
-    inside the image through the full camera model, on the rendered surface within ``rel_tol``). The render may be
-    smaller than the camera: it is read through the camera resized to it."""
-    from .data.gt import depth_agrees
-    from .geometry.cameras import project, scaled_camera
+def _in_view(camera, cam_from_world_34: np.ndarray, points3D_M3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(camera coordinates (M, 3), (M,) bool): the points in front of ``camera`` and inside its image through the
+    full camera model."""
+    from .geometry.cameras import project
 
     M = np.asarray(cam_from_world_34, np.float64)[:3]
     X = np.asarray(points3D_M3, np.float64)
@@ -144,10 +141,22 @@ def visible_matches(points3D_M3: np.ndarray, camera, cam_from_world_34: np.ndarr
     inside = (Xc[:, 2] > 1e-2) & np.isfinite(uv).all(1)
     inside[inside] &= ((uv[inside, 0] >= 0) & (uv[inside, 0] < camera.width) & (uv[inside, 1] >= 0)
                        & (uv[inside, 1] < camera.height))
+    return Xc, inside
+
+
+def visible_matches(points3D_M3: np.ndarray, camera, cam_from_world_34: np.ndarray, depth_HW: np.ndarray,
+                    rel_tol: float) -> np.ndarray:
+    """(M,) bool: the points a z-depth render ``depth_HW`` of ``camera`` at ``cam_from_world`` shows (in front,
+    inside the image through the full camera model, on the rendered surface within ``rel_tol``). The render may be
+    smaller than the camera: it is read through the camera resized to it."""
+    from .data.gt import depth_agrees
+    from .geometry.cameras import scaled_camera
+
+    Xc, inside = _in_view(camera, cam_from_world_34, points3D_M3)
     dcam = camera
     if depth_HW.shape != (camera.height, camera.width):
         dcam = scaled_camera(camera, depth_HW.shape[1], depth_HW.shape[0])
-    vis = np.zeros(len(X), bool)
+    vis = np.zeros(len(Xc), bool)
     vis[np.flatnonzero(inside)] = depth_agrees(Xc[inside], dcam, depth_HW, rel_tol)
     return vis
 
@@ -157,32 +166,25 @@ def visible_points(gaussians, camera, cam_from_world_34: np.ndarray, points3D_M3
     """:func:`visible_matches` against the z-depth of ``camera``'s view rendered at ``max_side`` pixels on its long
     side (0, or a camera no larger: its own size), rendered only at the pixels that the test reads (the points'
     pinhole projections into the render): (M,) bool."""
-    from .geometry.cameras import project, scaled_camera
+    from .data.gt import depth_close, render_pixels
+    from .geometry.cameras import scaled_camera
     from .raster import render_depth_at
 
-    M = np.asarray(cam_from_world_34, np.float64)[:3]
-    X = np.asarray(points3D_M3, np.float64)
-    Xc = X @ M[:, :3].T + M[:, 3]
-    uv, _ = project(camera, M, X)
-    inside = (Xc[:, 2] > 1e-2) & np.isfinite(uv).all(1)
-    inside[inside] &= ((uv[inside, 0] >= 0) & (uv[inside, 0] < camera.width) & (uv[inside, 1] >= 0)
-                       & (uv[inside, 1] < camera.height))
+    Xc, inside = _in_view(camera, cam_from_world_34, points3D_M3)
     w, h = int(camera.width), int(camera.height)
     dcam = camera
     if 0 < max_side < max(w, h):
         s = max_side / max(w, h)
         dcam = scaled_camera(camera, max(1, round(w * s)), max(1, round(h * s)))
-    vis = np.zeros(len(X), bool)
+    vis = np.zeros(len(Xc), bool)
     Xi = Xc[inside]
     if not len(Xi):
         return vis
-    K = np.asarray(dcam.calibration_matrix(), np.float64)
-    pin = (Xi @ K.T)[:, :2] / Xi[:, 2:3]  # as stages.data.gt.depth_agrees reads the render
-    ij = np.clip(np.floor(pin).astype(np.int64), 0, [int(dcam.width) - 1, int(dcam.height) - 1])
-    flat, back = np.unique(ij[:, 1] * int(dcam.width) + ij[:, 0], return_inverse=True)
-    d = render_depth_at(gaussians, dcam, M, np.c_[flat % int(dcam.width), flat // int(dcam.width)])[back]
-    d = d.astype(np.float64)
-    vis[np.flatnonzero(inside)] = (d > 0) & (np.abs(Xi[:, 2] - d) <= rel_tol * d)
+    dw = int(dcam.width)
+    ij = render_pixels(Xi, dcam, (int(dcam.height), dw))
+    flat, back = np.unique(ij[:, 1] * dw + ij[:, 0], return_inverse=True)  # each pixel rendered once
+    d = render_depth_at(gaussians, dcam, np.asarray(cam_from_world_34, np.float64)[:3], np.c_[flat % dw, flat // dw])
+    vis[np.flatnonzero(inside)] = depth_close(Xi[:, 2], d[back], rel_tol)
     return vis
 
 

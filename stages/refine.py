@@ -260,12 +260,16 @@ def run(config: RefineConfig, poses: str | Path, scene: str | Path, images: str 
                       "iter_num_matches": np.asarray(rec["iter_num_matches"], np.int64),
                       "iter_num_inliers": np.asarray(rec["iter_num_inliers"], np.int64),
                       "iter_accepted": np.asarray(rec["iter_accepted"], bool)}
-                reason = "" if confirmed(rec) else (
-                    f"unverified: no iteration improved (the render at the pose gave at most "
-                    f"{max(rec['iter_num_inliers'], default=0)} SIFT inliers, {config.min_inliers} needed); the input "
-                    "pose is kept") if not any(rec["iter_accepted"]) else (
-                    f"unverified: the render at the refined pose gave {rec['iter_num_inliers'][last_accepted(rec) + 1]} "
-                    f"SIFT inliers ({config.min_inliers} needed)")
+                if confirmed(rec):
+                    reason = ""
+                elif last_accepted(rec) < 0:
+                    reason = (f"unverified: no iteration improved (the render at the pose gave at most "
+                              f"{max(rec['iter_num_inliers'], default=0)} SIFT inliers, {config.min_inliers} needed); "
+                              "the input pose is kept")
+                else:
+                    reason = (f"unverified: the render at the refined pose gave "
+                              f"{rec['iter_num_inliers'][last_accepted(rec) + 1]} SIFT inliers ({config.min_inliers} "
+                              "needed)")
                 writer.add(name, ds, {**attrs, "reason": reason, **({"start": begun} if fallback is not None else {})})
             if progress:
                 progress(done, len(todo))

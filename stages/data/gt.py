@@ -29,11 +29,23 @@ def depth_agrees(Xc_N3: np.ndarray, camera, depth_HW: np.ndarray, rel_tol: float
     """(N,) bool: whether each point (camera coordinates, in front and inside the image) lies on the surface a
     pinhole z-depth render of the camera shows at its pinhole projection, within max(rel_tol * depth, abs_tol);
     False where the render shows nothing (depth 0)."""
+    ij = render_pixels(Xc_N3, camera, depth_HW.shape)
+    return depth_close(Xc_N3[:, 2], depth_HW[ij[:, 1], ij[:, 0]], rel_tol, abs_tol)
+
+
+def render_pixels(Xc_N3: np.ndarray, camera, shape_HW: tuple[int, int]) -> np.ndarray:
+    """(N, 2) int64 (x, y): the pixel of a pinhole render of ``camera`` (H, W = ``shape_HW``) that shows each point
+    (camera coordinates, in front), clipped to the image: where :func:`depth_agrees` reads the render."""
     K = np.asarray(camera.calibration_matrix(), np.float64)
-    pin = (Xc_N3 @ K.T)[:, :2] / Xc_N3[:, 2:3]  # where the (pinhole) depth render shows the point
-    ij = np.clip(np.floor(pin).astype(np.int64), 0, [depth_HW.shape[1] - 1, depth_HW.shape[0] - 1])
-    d = depth_HW[ij[:, 1], ij[:, 0]].astype(np.float64)
-    return (d > 0) & (np.abs(Xc_N3[:, 2] - d) <= np.maximum(rel_tol * d, abs_tol))
+    pin = (Xc_N3 @ K.T)[:, :2] / Xc_N3[:, 2:3]
+    return np.clip(np.floor(pin).astype(np.int64), 0, [shape_HW[1] - 1, shape_HW[0] - 1])
+
+
+def depth_close(z_N: np.ndarray, depth_N: np.ndarray, rel_tol: float, abs_tol: float = 0.0) -> np.ndarray:
+    """(N,) bool: points at camera depth ``z`` lie on the rendered depths ``depth`` (read at their pixels) within
+    max(rel_tol * depth, abs_tol); False where the render shows nothing (depth 0)."""
+    d = np.asarray(depth_N).astype(np.float64)
+    return (d > 0) & (np.abs(z_N - d) <= np.maximum(rel_tol * d, abs_tol))
 
 
 def resize_affine(orig_wh: tuple[int, int], net_wh: tuple[int, int]) -> np.ndarray:

@@ -55,7 +55,7 @@ class SiftMatcher:
         # OpenCV puts pixel centres at integers; ours are at +0.5
         return np.array([k.pt for k in kps], np.float32) + 0.5, desc.astype(np.float32)
 
-    def _detect_first(self, rgb_HW3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _detect_query(self, rgb_HW3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`detect`, remembered in this process by the image's content: refine matches one query to a render
         per iteration, and ``localize`` refines a query again from a second start and in its retry."""
         import hashlib
@@ -69,7 +69,7 @@ class SiftMatcher:
         return found
 
     def __call__(self, rgb0: np.ndarray, rgb1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k0, d0 = self._detect_first(rgb0)
+        k0, d0 = self._detect_query(rgb0)
         k1, d1 = self.detect(rgb1)
         if len(k0) < 2 or len(k1) < 2:
             return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)

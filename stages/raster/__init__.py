@@ -105,8 +105,8 @@ def render(g, camera, cam_from_world, background=(0.0, 0.0, 0.0), backend: str =
 
 def render_depth_at(g, camera, cam_from_world, pixels_M2: np.ndarray, backend: str = "auto") -> np.ndarray:
     """:func:`render`'s ``depth_HW`` at the integer pixels ``pixels_M2`` (x, y, inside the camera's image) only, (M,)
-    float32: on the CPU composited at those pixels alone, with the same values (a test that reads a few pixels of a
-    depth render, like PnP's visibility test, no longer pays for the whole image)."""
+    float32: on the CPU composited at those pixels alone, with the same values to a unit in the last place (a test
+    that reads a few pixels of a depth render, like PnP's visibility test, no longer pays for the whole image)."""
     if backend not in BACKENDS:
         raise InputError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     pix = np.asarray(pixels_M2, np.int64).reshape(-1, 2)

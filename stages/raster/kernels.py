@@ -209,6 +209,23 @@ def bin_tiles(order_M, rect_M4, tiles_x, tiles_y):
     return offsets, ids
 
 
+@njit(cache=True, inline="always")
+def _footprint(u, v, ca, cb, cc, o, x0, y0, x1, y1):
+    """The pixel box [bx0, bx1) x [by0, by1) of a Gaussian's alpha >= 1/255 within the tile [x0, x1) x [y0, y1)
+    (the 1-px margin absorbs rounding), and the power below which its alpha is below 1/255 for sure (the exp is
+    skipped there): what :func:`composite` and :func:`composite_depth_at` test a pixel against."""
+    r2 = 2.0 * math.log(float(o) / ALPHA_MIN)
+    det = float(ca) * float(cc) - float(cb) * float(cb)
+    ex, ey = 1e30, 1e30  # a conic that underflowed in float32: the whole tile
+    if det > 0.0:
+        ex, ey = min(math.sqrt(r2 * cc / det), 1e30), min(math.sqrt(r2 * ca / det), 1e30)
+    bx0 = int(math.floor(max(u - ex - 1.5, x0)))
+    bx1 = int(math.floor(min(u + ex + 0.5, x1 - 1))) + 1
+    by0 = int(math.floor(max(v - ey - 1.5, y0)))
+    by1 = int(math.floor(min(v + ey + 0.5, y1 - 1))) + 1
+    return bx0, bx1, by0, by1, np.float32(-0.5 * r2 - 1e-3)
+
+
 # fast-math without the no-NaN / no-Inf assumptions, so that overflowing footprints stay well defined
 @njit(parallel=True, cache=True, fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
 def composite(offsets_T, ids_I, xy_N2, conic_N3, opac_N, rgb_N3, depth_N, width, height, tiles_x, bg_3,
@@ -235,17 +252,7 @@ def composite(offsets_T, ids_I, xy_N2, conic_N3, opac_N, rgb_N3, depth_N, width,
             u, v = xy_N2[g, 0], xy_N2[g, 1]
             ca, cb, cc = conic_N3[g, 0], conic_N3[g, 1], conic_N3[g, 2]
             o = opac_N[g]
-            # bounding box of alpha >= 1/255 within the tile (the 1-px margin absorbs rounding)
-            r2 = 2.0 * math.log(float(o) / ALPHA_MIN)
-            det = float(ca) * float(cc) - float(cb) * float(cb)
-            ex, ey = 1e30, 1e30  # a conic that underflowed in float32: the whole tile
-            if det > 0.0:
-                ex, ey = min(math.sqrt(r2 * cc / det), 1e30), min(math.sqrt(r2 * ca / det), 1e30)
-            bx0 = int(math.floor(max(u - ex - 1.5, x0)))
-            bx1 = int(math.floor(min(u + ex + 0.5, x1 - 1))) + 1
-            by0 = int(math.floor(max(v - ey - 1.5, y0)))
-            by1 = int(math.floor(min(v + ey + 0.5, y1 - 1))) + 1
-            power_min = np.float32(-0.5 * r2 - 1e-3)  # below it alpha < 1/255 for sure: skip the exp
+            bx0, bx1, by0, by1, power_min = _footprint(u, v, ca, cb, cc, o, x0, y0, x1, y1)
             cr, cg, cbl, z = rgb_N3[g, 0], rgb_N3[g, 1], rgb_N3[g, 2], depth_N[g]
             for py in range(by0, by1):
                 dy = v - (np.float32(py) + half)
@@ -290,7 +297,8 @@ def composite_depth_at(offsets_T, ids_I, xy_N2, conic_N3, opac_N, depth_N, width
                        qpix_Q2, alpha_Q, depth_acc_Q):
     """:func:`composite`'s alpha and accumulated depth at some pixels only: ``qpix_Q2`` (x, y), grouped by tile
     (tile t's are rows ``qstart_T[t]:qstart_T[t + 1]``). Each pixel goes through the same Gaussians, tests and
-    arithmetic as in :func:`composite`, so that its values are that render's (writes the ``*_Q`` outputs)."""
+    arithmetic as in :func:`composite`, so that its values are that render's to a unit in the last place (the
+    compiler vectorises the exp of the full render's rows; writes the ``*_Q`` outputs)."""
     num_tiles = offsets_T.shape[0] - 1
     alpha_min = np.float32(ALPHA_MIN)
     alpha_max = np.float32(ALPHA_MAX)
@@ -314,16 +322,7 @@ def composite_depth_at(offsets_T, ids_I, xy_N2, conic_N3, opac_N, depth_N, width
             u, v = xy_N2[g, 0], xy_N2[g, 1]
             ca, cb, cc = conic_N3[g, 0], conic_N3[g, 1], conic_N3[g, 2]
             o = opac_N[g]
-            r2 = 2.0 * math.log(float(o) / ALPHA_MIN)
-            det = float(ca) * float(cc) - float(cb) * float(cb)
-            ex, ey = 1e30, 1e30
-            if det > 0.0:
-                ex, ey = min(math.sqrt(r2 * cc / det), 1e30), min(math.sqrt(r2 * ca / det), 1e30)
-            bx0 = int(math.floor(max(u - ex - 1.5, x0)))
-            bx1 = int(math.floor(min(u + ex + 0.5, x1 - 1))) + 1
-            by0 = int(math.floor(max(v - ey - 1.5, y0)))
-            by1 = int(math.floor(min(v + ey + 0.5, y1 - 1))) + 1
-            power_min = np.float32(-0.5 * r2 - 1e-3)
+            bx0, bx1, by0, by1, power_min = _footprint(u, v, ca, cb, cc, o, x0, y0, x1, y1)
             z = depth_N[g]
             for q in range(n):
                 if done[q]:
